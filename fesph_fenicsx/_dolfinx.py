@@ -1,0 +1,128 @@
+"""Every DOLFINx-version-specific call of the project (0.5.2 on Debian 12, 0.9 on Debian 13).
+
+Nothing else in the package imports a DOLFINx name whose spelling changed between versions.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+
+import dolfinx
+import dolfinx.fem
+import dolfinx.io
+import dolfinx.io.gmshio
+import dolfinx.la
+import dolfinx.mesh
+
+VERSION = tuple(int(p) for p in dolfinx.__version__.split(".")[:2])
+NEW_API = VERSION >= (0, 7)
+
+
+def vector_p1_space(msh):
+    """Continuous piecewise-linear vector space (gdim components)."""
+    gdim = msh.geometry.dim
+    if NEW_API:
+        return dolfinx.fem.functionspace(msh, ("Lagrange", 1, (gdim,)))
+    return dolfinx.fem.VectorFunctionSpace(msh, ("CG", 1))
+
+
+def dg0_vector_space(msh, n: int):
+    """Piecewise-constant space with n components per cell."""
+    if NEW_API:
+        return dolfinx.fem.functionspace(msh, ("DG", 0, (n,)))
+    return dolfinx.fem.VectorFunctionSpace(msh, ("DG", 0), dim=n)
+
+
+def _adjacency_rows(adj, width: int) -> npt.NDArray[np.int32]:
+    if isinstance(adj, np.ndarray):
+        return adj.reshape(-1, width)
+    return adj.array.reshape(-1, width)
+
+
+def cell_dofs(V) -> npt.NDArray[np.int32]:
+    """The (block) dofs of every local cell, shape (num_cells, dofs per cell)."""
+    lst = V.dofmap.list
+    if isinstance(lst, np.ndarray):
+        return lst
+    width = lst.links(0).shape[0] if lst.num_nodes else 1
+    return lst.array.reshape(-1, width)
+
+
+def geometry_dofs(msh) -> npt.NDArray[np.int32]:
+    """Geometry node indices of every local cell, shape (num_cells, nodes per cell)."""
+    dm = msh.geometry.dofmap
+    if isinstance(dm, np.ndarray):
+        return dm
+    width = dm.links(0).shape[0] if dm.num_nodes else 3
+    return dm.array.reshape(-1, width)
+
+
+def cell_vertices(msh) -> npt.NDArray[np.int32]:
+    tdim = msh.topology.dim
+    msh.topology.create_connectivity(tdim, 0)
+    return _adjacency_rows(msh.topology.connectivity(tdim, 0), tdim + 1)
+
+
+def scatter_reverse_add(vec) -> None:
+    """Collective. Add ghost contributions of a la.Vector into their owners."""
+    if NEW_API:
+        vec.scatter_reverse(dolfinx.la.InsertMode.add)
+    else:
+        vec.scatter_reverse(dolfinx.la.ScatterMode.add)
+
+
+def scatter_forward(vec) -> None:
+    """Collective. Copy owned values to the ghosts of a la.Vector."""
+    vec.scatter_forward()
+
+
+def model_to_mesh(model, comm, rank: int, gdim: int):
+    """Collective. (mesh, cell tags, facet tags) from a gmsh model that lives on ``rank``."""
+    out = dolfinx.io.gmshio.model_to_mesh(model, comm, rank, gdim=gdim)
+    if hasattr(out, "mesh"):  # DOLFINx >= 0.10 returns a MeshData tuple
+        return out.mesh, out.cell_tags, out.facet_tags
+    return out[0], out[1], out[2]
+
+
+def form(expr):
+    return dolfinx.fem.form(expr)
+
+
+def assemble_vector_into(b: npt.NDArray[np.float64], L) -> None:
+    """Add the local contributions of the compiled form L into the array b (owned + ghosts)."""
+    dolfinx.fem.assemble_vector(b, L)
+
+
+def meshtags(msh, dim: int, indices, values):
+    indices = np.asarray(indices, dtype=np.int32)
+    order = np.argsort(indices)
+    return dolfinx.mesh.meshtags(msh, dim, indices[order],
+                                 np.asarray(values, dtype=np.int32)[order])
+
+
+def exterior_facet_indices(msh) -> npt.NDArray[np.int32]:
+    tdim = msh.topology.dim
+    msh.topology.create_connectivity(tdim - 1, tdim)
+    return dolfinx.mesh.exterior_facet_indices(msh.topology)
+
+
+def facet_vertices(msh) -> npt.NDArray[np.int32]:
+    tdim = msh.topology.dim
+    msh.topology.create_connectivity(tdim - 1, 0)
+    return _adjacency_rows(msh.topology.connectivity(tdim - 1, 0), tdim)
+
+
+def is_triangle_mesh(msh) -> bool:
+    return msh.topology.cell_type == dolfinx.mesh.CellType.triangle
+
+
+def xdmf_file(comm, path: str, mode: str = "w"):
+    return dolfinx.io.XDMFFile(comm, path, mode)
+
+
+def write_mesh_time_series(xdmf, msh, functions, t: float, first: bool) -> None:
+    if first:
+        xdmf.write_mesh(msh)
+    for f in functions:
+        xdmf.write_function(f, t)

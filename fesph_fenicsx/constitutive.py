@@ -1,0 +1,211 @@
+"""The constitutive update shared by FE quadrature points and SPH particles.
+
+Arrays in, arrays out: nothing here knows whether a point is a cell centroid or a particle
+(ALGORITHM.md §2, STYLE.md "one constitutive update for every material point").
+
+Tensors are (n, 3, 3) with index 0 = x (or r), 1 = y (or z), 2 = out of plane (θ in
+axisymmetric mode, z in plane strain).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from .materials import PointParameters
+
+Array = npt.NDArray[np.float64]
+
+# LS-DYNA-like bulk-viscosity defaults (ALGORITHM.md §2.3 [choice]).
+CQ_DEFAULT = 1.5  # quadratic coefficient, 1
+CL_DEFAULT = 0.06  # linear coefficient, 1
+
+
+class EOSLimitError(RuntimeError):
+    """A material point was compressed past the Mie–Grüneisen limit 1 − sη > 0."""
+
+    def __init__(self, message: str, index: int):
+        super().__init__(message)
+        self.index = index
+
+
+@dataclass
+class PointState:
+    """State of n material points (struct of arrays)."""
+
+    rho: Array  # (n,) kg/m^3
+    e: Array  # (n,) specific internal energy, J/kg
+    p: Array  # (n,) pressure, Pa (without artificial viscosity)
+    sdev: Array  # (n, 3, 3) deviatoric Cauchy stress, Pa
+    eps_p: Array  # (n,) equivalent plastic strain, 1
+    q: Array  # (n,) artificial (bulk) viscosity pressure, Pa
+
+    @classmethod
+    def at_rest(cls, rho0: Array) -> PointState:
+        n = rho0.shape[0]
+        return cls(rho=rho0.copy(), e=np.zeros(n), p=np.zeros(n), sdev=np.zeros((n, 3, 3)),
+                   eps_p=np.zeros(n), q=np.zeros(n))
+
+    FIELDS = ("rho", "e", "p", "sdev", "eps_p", "q")
+
+    def take(self, idx) -> PointState:
+        return PointState(**{f: getattr(self, f)[idx].copy() for f in self.FIELDS})
+
+    def append(self, other: PointState) -> PointState:
+        return PointState(**{f: np.concatenate([getattr(self, f), getattr(other, f)])
+                             for f in self.FIELDS})
+
+    def __len__(self) -> int:
+        return self.rho.shape[0]
+
+    def cauchy(self, with_q: bool = True) -> Array:
+        """σ = −(p + q) I + s, shape (n, 3, 3)."""
+        sig = self.sdev.copy()
+        ptot = self.p + self.q if with_q else self.p
+        for a in range(3):
+            sig[:, a, a] -= ptot
+        return sig
+
+
+def cold_pressure(eta: Array, rho0: Array, c0: Array, s: Array, gamma0: Array
+                  ) -> tuple[Array, Array]:
+    """Mie–Grüneisen reference pressure and its η-derivative (ALGORITHM.md §2.1).
+
+    p_ref(η) = ρ₀c₀²η(1 − Γ₀η/2)/(1 − sη)² for η > 0, ρ₀c₀²η for η ≤ 0, with η = 1 − ρ₀/ρ.
+    The full pressure is p = p_ref(η) + Γ₀ρ₀e.
+
+    Returns:
+        (p_ref, dp_ref/dη), both in Pa.
+    """
+    K0 = rho0 * c0 * c0
+    comp = eta > 0.0
+    den = 1.0 - s * np.where(comp, eta, 0.0)
+    p_ref = np.where(comp, K0 * eta * (1.0 - 0.5 * gamma0 * eta) / den**2, K0 * eta)
+    dp = np.where(comp,
+                  K0 * ((1.0 - gamma0 * eta) * den + 2.0 * s * eta * (1.0 - 0.5 * gamma0 * eta))
+                  / den**3,
+                  K0)
+    return p_ref, dp
+
+
+def check_compression(rho: Array, par: PointParameters) -> None:
+    """Raise EOSLimitError naming the first point with 1 − sη ≤ 0 or a bad density."""
+    eta = 1.0 - par.rho0 / rho
+    bad = ~(1.0 - par.s * eta > 0.0) | ~(rho > 0.0)
+    if np.any(bad):
+        i = int(np.flatnonzero(bad)[0])
+        raise EOSLimitError(
+            f"point {i}: density {rho[i]:.6g} kg/m^3 is past the Mie-Grueneisen limit "
+            f"(eta = {eta[i]:.4g}, 1/s = {1.0 / par.s[i]:.4g})", i)
+
+
+def pressure(rho: Array, e: Array, par: PointParameters) -> Array:
+    """Mie–Grüneisen pressure p(ρ, e) in Pa (ALGORITHM.md §2.1)."""
+    check_compression(rho, par)
+    eta = 1.0 - par.rho0 / rho
+    p_ref, _ = cold_pressure(eta, par.rho0, par.c0, par.s, par.gamma0)
+    return p_ref + par.gamma0 * par.rho0 * e
+
+
+def bulk_sound_speed(rho: Array, p: Array, par: PointParameters) -> Array:
+    """c_b = √(∂p/∂ρ|ₑ + p/ρ² ∂p/∂e|ρ), m/s; a negative square is clipped to 0."""
+    eta = 1.0 - par.rho0 / rho
+    _, dp_deta = cold_pressure(eta, par.rho0, par.c0, par.s, par.gamma0)
+    c2 = dp_deta * par.rho0 / rho**2 + p * par.gamma0 * par.rho0 / rho**2
+    return np.sqrt(np.maximum(c2, 0.0))
+
+
+def longitudinal_sound_speed(rho: Array, p: Array, par: PointParameters) -> Array:
+    """c_L = √(c_b² + 4G/(3ρ)), m/s."""
+    cb = bulk_sound_speed(rho, p, par)
+    return np.sqrt(cb * cb + 4.0 * par.G / (3.0 * rho))
+
+
+def von_mises(sdev: Array) -> Array:
+    """σ_eq = √(3/2 s:s), Pa."""
+    return np.sqrt(1.5 * np.einsum("nij,nij->n", sdev, sdev))
+
+
+def deviator(D: Array) -> Array:
+    out = D.copy()
+    tr = np.trace(D, axis1=1, axis2=2) / 3.0
+    for a in range(3):
+        out[:, a, a] -= tr
+    return out
+
+
+def radial_return(sdev: Array, D: Array, W: Array, dt: float, par: PointParameters
+                  ) -> tuple[Array, Array]:
+    """Hypoelastic Jaumann trial stress and von Mises radial return (ALGORITHM.md §2.2).
+
+    s* = sⁿ + Δt(2G D′ + W·sⁿ − sⁿ·W); if √(3/2 s*:s*) > Y₀, s = s* Y₀/σ_eq* and
+    Δε̄ᵖ = (σ_eq* − Y₀)/(3G).
+
+    Returns:
+        (s_new, Δε̄ᵖ).
+    """
+    Ws = W @ sdev
+    trial = sdev + dt * (2.0 * par.G[:, None, None] * deviator(D) + Ws + Ws.transpose(0, 2, 1))
+    # W·s − s·W = W·s + (W·s)ᵀ because W is skew and s symmetric.
+    seq = von_mises(trial)
+    yielding = seq > par.Y0
+    scale = np.where(yielding, par.Y0 / np.where(yielding, seq, 1.0), 1.0)
+    deps = np.where(yielding, (seq - par.Y0) / (3.0 * par.G), 0.0)
+    return trial * scale[:, None, None], deps
+
+
+def artificial_viscosity(rho: Array, length: Array, trD: Array, cb: Array,
+                         Cq: float = CQ_DEFAULT, Cl: float = CL_DEFAULT) -> Array:
+    """Bulk viscosity q = ρ l (C_q² l (tr D)² − C_l c_b tr D) for tr D < 0, else 0 (§2.3)."""
+    comp = trD < 0.0
+    return np.where(comp, rho * length * (Cq * Cq * length * trD * trD - Cl * cb * trD), 0.0)
+
+
+def update(state: PointState, rho_new: Array, D: Array, W: Array, dt: float,
+           par: PointParameters, q_new: Array | None = None,
+           failed: Array | None = None) -> None:
+    """Advance the state of every point by one step, in place.
+
+    Density comes from the caller (FE: cell volume; SPH: continuity). The deviator follows
+    :func:`radial_return`; the energy equation ρ de/dt = s:D − (p + q) tr D is integrated
+    with the trapezoidal rule in the deviatoric power and in the pressure, which is exact for
+    the volume change because the Mie–Grüneisen p is linear in e:
+    e¹ (1 + ½Γ₀ρ₀Δv) = e⁰ − ½(p⁰ + p_ref(ρ¹) + 2q)Δv + ½Δt (s⁰ + s¹):D/ρ̄, Δv = 1/ρ¹ − 1/ρ⁰.
+
+    Args:
+        state: the points' state at tⁿ, overwritten with tⁿ⁺¹.
+        rho_new: density at tⁿ⁺¹, kg/m³.
+        D, W: strain rate and spin at tⁿ⁺½, (n, 3, 3), 1/s.
+        dt: time step, s.
+        par: the points' material parameters.
+        q_new: artificial viscosity for this step (Pa), or None for q = 0.
+        failed: boolean mask of eroded points: no deviator and no tension (ALGORITHM.md §6).
+    """
+    check_compression(rho_new, par)
+    s_new, deps = radial_return(state.sdev, D, W, dt, par)
+    if failed is not None and failed.any():
+        s_new[failed] = 0.0
+        deps[failed] = 0.0
+    q = np.zeros_like(rho_new) if q_new is None else q_new
+    rho_mid = 0.5 * (state.rho + rho_new)
+    dv = 1.0 / rho_new - 1.0 / state.rho
+    w_dev = 0.5 * dt * np.einsum("nij,nij->n", state.sdev + s_new, D) / rho_mid
+    eta = 1.0 - par.rho0 / rho_new
+    p_ref, _ = cold_pressure(eta, par.rho0, par.c0, par.s, par.gamma0)
+    B = par.gamma0 * par.rho0
+    e_new = (state.e - 0.5 * (state.p + p_ref + 2.0 * q) * dv + w_dev) / (1.0 + 0.5 * B * dv)
+    p_new = p_ref + B * e_new
+    if failed is not None and failed.any():
+        # An eroded point carries no tension: where p would be negative it is 0, and the
+        # energy equation uses that same pressure, so no work is done that forces do not do.
+        cut = failed & (p_new < 0.0)
+        p_new[cut] = 0.0
+        e_new[cut] = state.e[cut] - 0.5 * (state.p[cut] + 2.0 * q[cut]) * dv[cut] + w_dev[cut]
+    state.rho[:] = rho_new
+    state.e[:] = e_new
+    state.p[:] = p_new
+    state.sdev[:] = s_new
+    state.eps_p[:] += deps
+    state.q[:] = q

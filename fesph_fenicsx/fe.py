@@ -1,0 +1,280 @@
+"""The Lagrangian FE solid on DOLFINx: P1 triangles, one-point quadrature, lumped mass.
+
+DOLFINx holds the mesh and its partition, assembles the internal-force vector from a
+compiled UFL form on the current geometry every step and exchanges ghost values. Per-cell
+state lives in NumPy arrays (struct of arrays) that a particle set can take over cell by
+cell (ALGORITHM.md §3.1, §4).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import numpy.typing as npt
+import ufl
+
+import dolfinx.fem
+
+from . import _dolfinx
+from .constitutive import PointState
+from .materials import Material, PointParameters
+from .scene import BC_KINDS, Scene
+
+Array = npt.NDArray[np.float64]
+
+
+class FESolid:
+    """The FE part of a scene.
+
+    Node arrays are indexed by the (block) dof of the P1 vector space, owned dofs first;
+    cell arrays by the local owned cell. Every method that communicates says "Collective".
+
+    Attributes:
+        x, v: node positions (m) and velocities (m/s), (n_nodes, 2).
+        mass: lumped nodal mass (kg; in axisymmetric mode the ring mass), (n_nodes,).
+        state: PointState of the cells (one quadrature point each).
+        par: PointParameters of the cells.
+        active: cell still in the FE system.
+        failed: cell eroded (method ``fe``): hydrostatic compression only.
+    """
+
+    def __init__(self, scene: Scene, materials: list[Material]):
+        self.scene = scene
+        msh = scene.msh
+        self.msh = msh
+        self.comm = msh.comm
+        self.axisymmetric = scene.mode == "axisymmetric"
+        tdim = msh.topology.dim
+        self.n_cells = msh.topology.index_map(tdim).size_local
+        self.V = _dolfinx.vector_p1_space(msh)
+        self.S = _dolfinx.dg0_vector_space(msh, 4)
+        imap = self.V.dofmap.index_map
+        self.n_owned_nodes = imap.size_local
+        self.n_nodes = imap.size_local + imap.num_ghosts
+        all_dofs = _dolfinx.cell_dofs(self.V)
+        all_geo = _dolfinx.geometry_dofs(msh)
+        self.cells = np.ascontiguousarray(all_dofs[: self.n_cells], dtype=np.int64)
+        self.geo_of_node = np.empty(self.n_nodes, dtype=np.int64)
+        self.geo_of_node[all_dofs.ravel()] = all_geo.ravel()
+        self.global_node = imap.local_to_global(np.arange(self.n_nodes, dtype=np.int32))
+        self.sdof = _dolfinx.cell_dofs(self.S)[: self.n_cells, 0].astype(np.int64)
+
+        # Bodies and materials per cell.
+        body_tag = scene.cell_body_tags()
+        self.body_tags = sorted(scene.bodies)
+        self.body = np.searchsorted(self.body_tags, body_tag)
+        mat_of_tag = {t: materials.index(scene.bodies[t].material) for t in self.body_tags}
+        self.material_index = np.array([mat_of_tag[t] for t in body_tag], dtype=np.int64)
+        self.par = PointParameters.gather(materials, self.material_index)
+
+        # Geometry and mass (Lagrangian: cell mass fixed at t = 0).
+        self.x = msh.geometry.x[self.geo_of_node, :2].copy()
+        area2 = self._signed_area2(self.x)
+        self.orientation = np.sign(area2)
+        self.area0 = 0.5 * np.abs(area2)
+        self.volume0 = self.cell_volume(self.x)
+        self.cell_mass = self.par.rho0 * self.volume0
+        self.node_share = self._node_mass_shares(self.x)  # (n_cells, 3) kg
+        self.state = PointState.at_rest(self.par.rho0)
+        self.active = np.ones(self.n_cells, dtype=bool)
+        self.failed = np.zeros(self.n_cells, dtype=bool)
+
+        # Initial velocity per body (node velocity from any of its cells).
+        self.v = np.zeros_like(self.x)
+        for k, tag in enumerate(self.body_tags):
+            cells_k = self.cells[self.body == k]
+            self.v[cells_k.ravel()] = scene.bodies[tag].velocity
+        self._mass_fn = dolfinx.fem.Function(self.V)
+        self.mass = np.zeros(self.n_nodes)
+        self.update_mass()
+        self.fixed = self._constraint_mask(scene)
+        self.v[self.fixed] = 0.0
+
+        # Internal force from a compiled UFL form, one-point (centroid) quadrature.
+        self._sig = dolfinx.fem.Function(self.S)
+        self._fint = dolfinx.fem.Function(self.V)
+        self._sig_view = self._sig.x.array.reshape(-1, 4)
+        w = ufl.TestFunction(self.V)
+        sig = self._sig
+        dxq = ufl.dx(metadata={"quadrature_degree": 1})
+        if self.axisymmetric:
+            r = ufl.SpatialCoordinate(msh)[0]
+            integrand = (sig[0] * w[0].dx(0) * r + sig[1] * w[1].dx(1) * r + sig[2] * w[0]
+                         + sig[3] * (w[0].dx(1) + w[1].dx(0)) * r)
+            self._L = _dolfinx.form(2.0 * math.pi * integrand * dxq)
+        else:
+            integrand = (sig[0] * w[0].dx(0) + sig[1] * w[1].dx(1)
+                         + sig[3] * (w[0].dx(1) + w[1].dx(0)))
+            self._L = _dolfinx.form(integrand * dxq)
+
+    # -- geometry ----------------------------------------------------------------------
+    def _signed_area2(self, x: Array) -> Array:
+        p = x[self.cells]
+        return ((p[:, 1, 0] - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1])
+                - (p[:, 2, 0] - p[:, 0, 0]) * (p[:, 1, 1] - p[:, 0, 1]))
+
+    def area(self, x: Array | None = None) -> Array:
+        """Cell area in the current orientation (negative if inverted), m²."""
+        return 0.5 * self.orientation * self._signed_area2(self.x if x is None else x)
+
+    def centroid(self, x: Array | None = None) -> Array:
+        return (self.x if x is None else x)[self.cells].mean(axis=1)
+
+    def cell_volume(self, x: Array) -> Array:
+        """Cell volume: 2π r_c A in axisymmetric mode (ring), A per unit thickness otherwise."""
+        a = 0.5 * np.abs(self._signed_area2(x))
+        if self.axisymmetric:
+            return 2.0 * math.pi * x[self.cells][:, :, 0].mean(axis=1) * a
+        return a
+
+    def _node_mass_shares(self, x: Array) -> Array:
+        """Row-sum lumped mass per cell and node, ρ₀∫φ_a dV (kg), shape (n_cells, 3).
+
+        Axisymmetric: ρ₀ 2π A (2r_a + r_b + r_c)/12 (the row sum of the consistent ring mass);
+        plane strain: ρ₀A/3.
+        """
+        if self.axisymmetric:
+            r = x[self.cells][:, :, 0]
+            w = (r + r.sum(axis=1, keepdims=True)) / 12.0
+            return (self.par.rho0 * 2.0 * math.pi * self.area0)[:, None] * w
+        return np.repeat((self.cell_mass / 3.0)[:, None], 3, axis=1)
+
+    def characteristic_lengths(self, x: Array | None = None) -> tuple[Array, Array]:
+        """(smallest altitude 2A/longest edge, √A) per cell, m."""
+        x = self.x if x is None else x
+        p = x[self.cells]
+        edges = np.stack([p[:, 1] - p[:, 0], p[:, 2] - p[:, 1], p[:, 0] - p[:, 2]], axis=1)
+        longest = np.sqrt((edges**2).sum(axis=2).max(axis=1))
+        a = np.abs(self.area(x))
+        return 2.0 * a / longest, np.sqrt(a)
+
+    def velocity_gradient(self, x: Array, v: Array) -> tuple[Array, Array]:
+        """Strain rate D and spin W at the centroids, (n_cells, 3, 3), 1/s.
+
+        In axisymmetric mode D_θθ = v_r(centroid)/r_centroid.
+        """
+        p = x[self.cells]
+        u = v[self.cells]
+        area2 = self._signed_area2(x)
+        grad = np.empty((self.n_cells, 3, 2))
+        for a in range(3):
+            b, c = (a + 1) % 3, (a + 2) % 3
+            grad[:, a, 0] = p[:, b, 1] - p[:, c, 1]
+            grad[:, a, 1] = p[:, c, 0] - p[:, b, 0]
+        grad /= area2[:, None, None]
+        L2 = np.einsum("nai,naj->nij", u, grad)
+        D = np.zeros((self.n_cells, 3, 3))
+        W = np.zeros((self.n_cells, 3, 3))
+        D[:, :2, :2] = 0.5 * (L2 + L2.transpose(0, 2, 1))
+        W[:, :2, :2] = 0.5 * (L2 - L2.transpose(0, 2, 1))
+        if self.axisymmetric:
+            D[:, 2, 2] = u[:, :, 0].mean(axis=1) / p[:, :, 0].mean(axis=1)
+        return D, W
+
+    def set_geometry(self) -> None:
+        """Write the node positions into the DOLFINx mesh geometry (in place)."""
+        self.msh.geometry.x[self.geo_of_node, :2] = self.x
+
+    # -- mass, constraints, forces -------------------------------------------------------
+    def update_mass(self) -> None:
+        """Collective. Lumped nodal mass from the active cells' shares."""
+        local = np.bincount(self.cells.ravel(),
+                            weights=(self.node_share * self.active[:, None]).ravel(),
+                            minlength=self.n_nodes)
+        arr = self._mass_fn.x.array.reshape(-1, 2)
+        arr[:, 0] = local
+        arr[:, 1] = 0.0
+        _dolfinx.scatter_reverse_add(self._mass_fn.x)  # ghost shares -> owners
+        _dolfinx.scatter_forward(self._mass_fn.x)  # owners' totals -> ghosts
+        self.mass = arr[:, 0].copy()
+        # Round-off left by removing shares is not mass: a node with no active cell is free.
+        has_cell = np.bincount(self.cells[self.active].ravel(), minlength=self.n_nodes) > 0
+        self._node_has_cell_local = has_cell
+        self.mass[~has_cell & (self.mass < 1e-12 * max(1e-300, self.mass.max(initial=0)))] = 0.0
+        self.node_active = self.mass > 0.0
+
+    def _constraint_mask(self, scene: Scene) -> npt.NDArray[np.bool_]:
+        """(n_nodes, 2) mask of velocity components held at zero."""
+        fixed = np.zeros((self.n_nodes, 2), dtype=bool)
+        fv = _dolfinx.facet_vertices(self.msh)
+        vert_to_node = self._vertex_to_node()
+        for tag, kind in scene.boundaries.items():
+            facets = scene.facet_tags.indices[scene.facet_tags.values == tag]
+            nodes = vert_to_node[fv[facets].ravel()]
+            for comp, held in enumerate(BC_KINDS[kind]):
+                if held:
+                    fixed[nodes, comp] = True
+        if self.axisymmetric:
+            scale = max(float(np.abs(self.x).max(initial=0.0)), 1e-300)
+            fixed[np.abs(self.x[:, 0]) <= 1e-10 * scale, 0] = True
+        return fixed
+
+    def _vertex_to_node(self) -> npt.NDArray[np.int64]:
+        cv = _dolfinx.cell_vertices(self.msh)
+        all_dofs = _dolfinx.cell_dofs(self.V)
+        out = np.full(cv.max() + 1 if cv.size else 0, -1, dtype=np.int64)
+        out[cv.ravel()] = all_dofs.ravel()
+        return out
+
+    def stress_for_forces(self) -> Array:
+        """Cauchy stress incl. artificial viscosity of active cells, columns rr, zz, θθ, rz."""
+        st = self.state
+        ptot = (st.p + st.q) * self.active
+        out = np.empty((self.n_cells, 4))
+        out[:, 0] = st.sdev[:, 0, 0] * self.active - ptot
+        out[:, 1] = st.sdev[:, 1, 1] * self.active - ptot
+        out[:, 2] = st.sdev[:, 2, 2] * self.active - ptot
+        out[:, 3] = st.sdev[:, 0, 1] * self.active
+        return out
+
+    def internal_force(self) -> Array:
+        """Collective. f_int = ∫σ:∇w dV on the current geometry (N), (n_nodes, 2).
+
+        The mesh geometry must be current (:meth:`set_geometry`).
+        """
+        self._sig_view[self.sdof] = self.stress_for_forces()
+        arr = self._fint.x.array
+        arr[:] = 0.0
+        _dolfinx.assemble_vector_into(arr, self._L)
+        _dolfinx.scatter_reverse_add(self._fint.x)  # ghost contributions -> owners
+        _dolfinx.scatter_forward(self._fint.x)  # complete force on ghosts for local updates
+        return arr.reshape(-1, 2).copy()
+
+    # -- deactivation ---------------------------------------------------------------------
+    def deactivate(self, cells: npt.ArrayLike) -> dict[str, float]:
+        """Take cells out of the FE system (local cells; call :meth:`update_mass` after).
+
+        Each node of a cell loses that cell's mass share with its own velocity. Returns
+        what left the FE system with the cells: mass (kg), momentum (kg m/s, 2 components),
+        kinetic energy carried by the nodal shares (J) and internal energy (J).
+        """
+        cells = np.asarray(cells, dtype=np.int64)
+        cells = cells[self.active[cells]]
+        share = self.node_share[cells]
+        vn = self.v[self.cells[cells]]
+        out = {
+            "mass": float(share.sum()),
+            "momentum": (share[:, :, None] * vn).sum(axis=(0, 1)),
+            "kinetic": float(0.5 * (share * (vn**2).sum(axis=2)).sum()),
+            "internal": float((self.cell_mass[cells] * self.state.e[cells]).sum()),
+        }
+        self.active[cells] = False
+        return out
+
+    # -- reductions -----------------------------------------------------------------------
+    def owned_nodes(self) -> slice:
+        return slice(0, self.n_owned_nodes)
+
+    def kinetic_energy(self, v: Array | None = None) -> float:
+        """Local (owned nodes) kinetic energy, J."""
+        v = self.v if v is None else v
+        o = self.owned_nodes()
+        return float(0.5 * (self.mass[o] * (v[o] ** 2).sum(axis=1)).sum())
+
+    def momentum(self) -> Array:
+        o = self.owned_nodes()
+        return (self.mass[o, None] * self.v[o]).sum(axis=0)
+
+    def internal_energy(self) -> float:
+        return float((self.cell_mass * self.state.e * self.active).sum())

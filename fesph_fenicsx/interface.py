@@ -1,0 +1,470 @@
+"""The FE–SPH interface: slide-line correction (paper §3.2, eq. 3), rigid wall, contact search.
+
+ALGORITHM.md §5.2. A *slave* point (an SPH particle or an FE boundary node of another body)
+that has penetrated a *master* segment (a boundary edge of the active FE region, end nodes
+1 → 2) gets a normal impulse exchange with the two end nodes so that, afterwards, its normal
+velocity equals the linearly interpolated normal velocity of the segment, and it is then put
+back on the segment. Tangential velocities are untouched (frictionless).
+
+Conventions (used by every function here):
+
+- Segments are oriented node 1 → node 2 with the master body on the *left*, i.e. the
+  counter-clockwise orientation of the boundary of the master region, which is what
+  :func:`boundary_segments` returns. With the unit tangent τ = (x₂ − x₁)/L the outward unit
+  normal is τ rotated by −90°: n = (τ_y, −τ_x). The slave belongs on the +n side.
+- Signed distance d = (x_s − x₁)·n: d < 0 means the slave is inside the master body
+  (penetration depth −d). Parametric position ξ = (x_s − x₁)·τ / L, 0 at node 1, 1 at node 2.
+- Positions in m, velocities in m/s, masses in kg (in axisymmetric mode the nodal/particle
+  masses already carry the 2πr factor, x[:, 0] = r; the correction is done in the meridian
+  plane unchanged; an axis node's v_r = 0 condition must be re-applied by the caller).
+- A mass of ``np.inf`` is an immovable master (or slave) point; a mass ≤ 0 or NaN on a
+  point whose weight is needed is reported (:class:`ContactMassError`), never divided by.
+
+Closed form of eq. (3). Write the normal velocity components as v₁, v₂, v_i and put
+r₁ = 0, r₂ = L, r_i = ξL on the segment. With Δv_k = v_k′ − v_k, the linear- and
+angular-momentum equations give m₁Δv₁ = −(1 − ξ) J, m₂Δv₂ = −ξ J, m_iΔv_i = J for one scalar
+impulse J (N·s) along n acting at the contact point and shared by the end nodes with the
+linear-interpolation weights. The constraint v_i′ = (1 − ξ)v₁′ + ξv₂′ then gives
+
+    J = g / w,   g = (1 − ξ)v₁ + ξv₂ − v_i   (approach rate, m/s),
+    w = 1/m_i + (1 − ξ)²/m₁ + ξ²/m₂           (effective inverse mass, 1/kg),
+
+and the kinetic energy removed is ΔE = g²/(2w) ≥ 0 (a perfectly plastic impact of the
+reduced mass 1/w). It is applied only if g > 0 (approaching): a contact pushes, never pulls.
+The positional correction uses the same weights with the "gap" −d in place of g:
+P = −d/w (kg·m), s_i = P/m_i, s₁ = −(1 − ξ)P/m₁, s₂ = −ξP/m₂ (shifts along n, m), so that
+Σ m s = 0 (centre of mass fixed), Σ m s r = 0 (first moment along the segment fixed) and the
+slave lands exactly on the moved segment at the same ξ. It is applied whenever d < 0.
+Infinite masses enter as 1/m = 0; a term whose weight (1 − ξ) or ξ is exactly 0 is dropped
+(so ξ = 0 and ξ = 1 are a plain two-body impact with the end node). Zero masses are
+reported, not handled: a zero-mass slave or a segment with zero total mass has no solution,
+and the limit m₁ → 0 < m₂ (node 1 alone absorbs the correction, Δv₁ = −g/(1 − ξ)) is
+ill-conditioned near ξ = 1; in the FE–SPH code a boundary segment of the active region has
+nodes of active cells, so a zero nodal mass there is a bug upstream.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numba
+import numpy as np
+import numpy.typing as npt
+from scipy.spatial import cKDTree
+
+Array = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+BoolArray = npt.NDArray[np.bool_]
+
+XI_TOL_DEFAULT = 1e-6  # tolerance on ξ ∈ [0, 1] in the contact search, 1 (fraction of L)
+DEPTH_FRACTION_DEFAULT = 0.5  # deepest penetration grabbed, fraction of segment length, 1
+
+# Status codes of the Numba kernel.
+_OK = -1
+
+
+class ContactMassError(ValueError):
+    """A contact pair has a zero/negative/NaN mass where a weight is needed.
+
+    Attributes:
+        index: index of the first offending pair (into the pair arrays).
+    """
+
+    def __init__(self, message: str, index: int):
+        super().__init__(message)
+        self.index = index
+
+
+class SlideLineResult(NamedTuple):
+    """Result of :func:`slide_line_correct` (new arrays; inputs are not modified)."""
+
+    xs: Array  # (K, 2) corrected slave positions, m
+    vs: Array  # (K, 2) corrected slave velocities, m/s
+    x1: Array  # (K, 2) corrected node-1 positions, m
+    v1: Array  # (K, 2) corrected node-1 velocities, m/s
+    x2: Array  # (K, 2) corrected node-2 positions, m
+    v2: Array  # (K, 2) corrected node-2 velocities, m/s
+    energy: Array  # (K,) kinetic energy removed (contact/sliding energy), J, ≥ 0
+    approaching: BoolArray  # (K,) the velocity correction was applied
+
+
+class WallResult(NamedTuple):
+    """Result of :func:`rigid_wall_correct` (new arrays; inputs are not modified)."""
+
+    x: Array  # (N, 2) corrected positions, m
+    v: Array  # (N, 2) corrected velocities, m/s
+    energy: Array  # (N,) kinetic energy removed, J, ≥ 0
+    contact: BoolArray  # (N,) point was behind the wall (and has been put back on it)
+
+
+class Contacts(NamedTuple):
+    """Penetrating slave/segment pairs from :func:`find_contacts`, sorted by slave index."""
+
+    slave: IntArray  # (K,) slave point index
+    segment: IntArray  # (K,) master segment index (row of seg_nodes)
+    xi: Array  # (K,) parametric position of the slave's projection, 1
+    depth: Array  # (K,) penetration depth −d > 0, m
+
+
+# --------------------------------------------------------------------------------------------
+# Slide-line correction (eq. 3)
+# --------------------------------------------------------------------------------------------
+
+
+@numba.njit(cache=True)
+def _inv_mass(m: float) -> float:
+    """1/m with 1/inf = 0 (m > 0 is checked by the caller)."""
+    if np.isinf(m):
+        return 0.0
+    return 1.0 / m
+
+
+@numba.njit(cache=True)
+def _slide_line_kernel(xs, vs, ms, xm, vm, mm, slave, seg_nodes, segment, energy, approaching):
+    """Sequential Gauss–Seidel pass over the pairs, in place (see :func:`slide_line_apply`).
+
+    Returns:
+        −1 if all pairs were processed, else the index of the first pair with a degenerate
+        geometry or mass (that pair and the following ones are left untouched).
+    """
+    for k in range(slave.shape[0]):
+        i = slave[k]
+        a = seg_nodes[segment[k], 0]
+        b = seg_nodes[segment[k], 1]
+        tx = xm[b, 0] - xm[a, 0]
+        ty = xm[b, 1] - xm[a, 1]
+        L = np.sqrt(tx * tx + ty * ty)
+        if not L > 0.0:
+            return k
+        tx /= L
+        ty /= L
+        nx = ty  # outward normal: tangent rotated by −90°
+        ny = -tx
+        rx = xs[i, 0] - xm[a, 0]
+        ry = xs[i, 1] - xm[a, 1]
+        xi = (rx * tx + ry * ty) / L
+        xi = min(max(xi, 0.0), 1.0)
+        d = rx * nx + ry * ny
+        c1 = 1.0 - xi
+        c2 = xi
+        # Inverse masses and weights; a zero weight drops the term (no 0 · inf). All masses
+        # are > 0 here (checked by _check_masses), m = inf gives 1/m = 0.
+        fi = _inv_mass(ms[i])
+        f1 = c1 * _inv_mass(mm[a]) if c1 != 0.0 else 0.0
+        f2 = c2 * _inv_mass(mm[b]) if c2 != 0.0 else 0.0
+        w = fi + c1 * f1 + c2 * f2  # 1/m_i + (1 − ξ)²/m₁ + ξ²/m₂
+        if not w > 0.0:  # immovable slave against an immovable (weighted) master
+            return k
+        # Velocity: impulse exchange, only when approaching.
+        vni = vs[i, 0] * nx + vs[i, 1] * ny
+        vn1 = vm[a, 0] * nx + vm[a, 1] * ny
+        vn2 = vm[b, 0] * nx + vm[b, 1] * ny
+        g = c1 * vn1 + c2 * vn2 - vni
+        if g > 0.0:
+            q = g / w
+            vs[i, 0] += fi * q * nx
+            vs[i, 1] += fi * q * ny
+            vm[a, 0] -= f1 * q * nx
+            vm[a, 1] -= f1 * q * ny
+            vm[b, 0] -= f2 * q * nx
+            vm[b, 1] -= f2 * q * ny
+            energy[k] = 0.5 * g * q
+            approaching[k] = True
+        # Position: same split of the gap −d, whenever penetrated.
+        if d < 0.0:
+            p = -d / w
+            xs[i, 0] += fi * p * nx
+            xs[i, 1] += fi * p * ny
+            xm[a, 0] -= f1 * p * nx
+            xm[a, 1] -= f1 * p * ny
+            xm[b, 0] -= f2 * p * nx
+            xm[b, 1] -= f2 * p * ny
+    return _OK
+
+
+def _check_masses(ms: Array, mm: Array, slave: IntArray, n1: IntArray, n2: IntArray,
+                  xs: Array, xm: Array) -> None:
+    """Zero-mass guard (before anything is modified): raise :class:`ContactMassError`."""
+    msl, m1, m2 = ms[slave], mm[n1], mm[n2]
+    bad = ~(msl > 0.0) | ~(m1 > 0.0) | ~(m2 > 0.0)
+    bad |= np.isinf(msl) & np.isinf(m1) & np.isinf(m2)
+    if np.any(bad):
+        k = int(np.flatnonzero(bad)[0])
+        raise ContactMassError(
+            f"slide line: pair {k} (slave {slave[k]} at {xs[slave[k]].tolist()} m, mass "
+            f"{msl[k]} kg; segment nodes {n1[k]}, {n2[k]} at {xm[n1[k]].tolist()}, "
+            f"{xm[n2[k]].tolist()} m, masses {m1[k]}, {m2[k]} kg): every point of a contact "
+            f"pair needs a mass > 0 (and not all three infinite); {int(bad.sum())} such "
+            f"pair(s)", k)
+
+
+def slide_line_apply(xs: Array, vs: Array, ms: Array, xm: Array, vm: Array, mm: Array,
+                     slave: npt.ArrayLike, seg_nodes: npt.ArrayLike,
+                     segment: npt.ArrayLike) -> tuple[Array, BoolArray]:
+    """Apply the slide-line correction (eq. 3) to indexed pairs, IN PLACE.
+
+    Pairs may share slave points and master nodes: they are processed sequentially in the
+    given order (a Numba loop, one Gauss–Seidel sweep), each pair seeing the positions and
+    velocities left by the previous ones and recomputing its own n, ξ (clipped to [0, 1]) and
+    d from them. The result is deterministic for a given pair order (:func:`find_contacts`
+    sorts by slave index). For independent pairs it equals :func:`slide_line_correct`.
+    The slave arrays and the master arrays may be the same arrays (FE nodes of one body
+    against segments of another body in one node array).
+
+    See the module docstring for the equations: J = g/w, w = 1/m_i + (1 − ξ)²/m₁ + ξ²/m₂,
+    ΔE = g²/(2w), positional split P = −d/w.
+
+    Args:
+        xs: (Ns, 2) slave positions, m (modified).
+        vs: (Ns, 2) slave velocities, m/s (modified).
+        ms: (Ns,) slave masses, kg (``np.inf`` allowed).
+        xm: (Nm, 2) master node positions, m (modified).
+        vm: (Nm, 2) master node velocities, m/s (modified).
+        mm: (Nm,) master node masses, kg (``np.inf`` = immovable node).
+        slave: (K,) slave index of each pair.
+        seg_nodes: (S, 2) master segments, node 1 → node 2, master body on the left.
+        segment: (K,) segment index of each pair.
+
+    Returns:
+        ``(energy, approaching)``: (K,) kinetic energy removed by each pair, J (≥ 0, book it
+        as contact/sliding energy), and (K,) whether the velocity correction was applied.
+
+    Raises:
+        ContactMassError: a slave or a segment node with mass ≤ 0 or NaN (this covers the
+            zero-mass slave and the massless segment), or slave and both nodes infinite.
+            Checked before anything is modified.
+        ValueError: a zero-length segment or an immovable slave against an immovable master
+            at its weighted end; pairs before the reported one have been applied.
+    """
+    slave = np.ascontiguousarray(slave, dtype=np.int64)
+    segment = np.ascontiguousarray(segment, dtype=np.int64)
+    seg_nodes = np.ascontiguousarray(seg_nodes, dtype=np.int64).reshape(-1, 2)
+    energy = np.zeros(slave.shape[0])
+    approaching = np.zeros(slave.shape[0], dtype=np.bool_)
+    if slave.shape[0] == 0:
+        return energy, approaching
+    n1, n2 = seg_nodes[segment, 0], seg_nodes[segment, 1]
+    _check_masses(ms, mm, slave, n1, n2, xs, xm)
+    status = _slide_line_kernel(xs, vs, ms, xm, vm, mm, slave, seg_nodes, segment, energy,
+                                approaching)
+    if status != _OK:
+        k = status
+        raise ValueError(
+            f"slide line: pair {k} is degenerate (slave {slave[k]} at {xs[slave[k]].tolist()} "
+            f"m, mass {ms[slave[k]]} kg; segment nodes at {xm[n1[k]].tolist()}, "
+            f"{xm[n2[k]].tolist()} m, masses {mm[n1[k]]}, {mm[n2[k]]} kg): zero-length "
+            f"segment or no movable point; pairs 0..{k - 1} were applied")
+    return energy, approaching
+
+
+def slide_line_correct(xs: npt.ArrayLike, vs: npt.ArrayLike, ms: npt.ArrayLike,
+                       x1: npt.ArrayLike, v1: npt.ArrayLike, m1: npt.ArrayLike,
+                       x2: npt.ArrayLike, v2: npt.ArrayLike, m2: npt.ArrayLike
+                       ) -> SlideLineResult:
+    """Slide-line correction (paper eq. 3) of K independent slave/segment pairs.
+
+    For each pair, with outward normal n = rot₋₉₀(x₂ − x₁)/|x₂ − x₁| (the slave belongs on the
+    +n side), ξ = clip((x_s − x₁)·τ/L, 0, 1) and d = (x_s − x₁)·n:
+
+        J = g/w,  g = (1 − ξ)v₁·n + ξ v₂·n − v_s·n,  w = 1/m_s + (1 − ξ)²/m₁ + ξ²/m₂,
+        v_s′ = v_s + (J/m_s) n,  v₁′ = v₁ − (1 − ξ)(J/m₁) n,  v₂′ = v₂ − ξ(J/m₂) n,
+
+    applied only if g > 0 (approaching), which conserves Σ m v, Σ m x × v (at the contact
+    configuration) and gives v_s′·n = (1 − ξ)v₁′·n + ξ v₂′·n; then, if d < 0, the shifts
+    s_s = P/m_s, s₁ = −(1 − ξ)P/m₁, s₂ = −ξP/m₂ along n with P = −d/w put the slave exactly
+    on the moved segment (centre of mass and first moment along the segment unchanged).
+    Removed kinetic energy: ΔE = g²/(2w) ≥ 0.
+
+    Args:
+        xs, vs, ms: slave positions (K, 2) m, velocities (K, 2) m/s, masses (K,) kg.
+        x1, v1, m1: node-1 positions, velocities, masses (``np.inf`` = immovable).
+        x2, v2, m2: node-2 positions, velocities, masses (``np.inf`` = immovable).
+
+    Returns:
+        :class:`SlideLineResult` with new arrays and the (K,) removed kinetic energy, J.
+
+    Raises:
+        ContactMassError: zero-mass guard (see :func:`slide_line_apply`); nothing returned.
+    """
+    xs_, vs_ = (np.array(a, dtype=np.float64).reshape(-1, 2) for a in (xs, vs))
+    K = xs_.shape[0]
+    ms_ = np.broadcast_to(np.asarray(ms, dtype=np.float64), (K,)).copy()
+    xm = np.concatenate([np.asarray(x1, dtype=np.float64).reshape(-1, 2),
+                         np.asarray(x2, dtype=np.float64).reshape(-1, 2)])
+    vm = np.concatenate([np.asarray(v1, dtype=np.float64).reshape(-1, 2),
+                         np.asarray(v2, dtype=np.float64).reshape(-1, 2)])
+    mm = np.concatenate([np.broadcast_to(np.asarray(m1, dtype=np.float64), (K,)),
+                         np.broadcast_to(np.asarray(m2, dtype=np.float64), (K,))])
+    idx = np.arange(K, dtype=np.int64)
+    seg_nodes = np.stack([idx, idx + K], axis=1)
+    energy, approaching = slide_line_apply(xs_, vs_, ms_, xm, vm, mm, idx, seg_nodes, idx)
+    return SlideLineResult(xs_, vs_, xm[:K].copy(), vm[:K].copy(), xm[K:].copy(),
+                           vm[K:].copy(), energy, approaching)
+
+
+# --------------------------------------------------------------------------------------------
+# Rigid wall
+# --------------------------------------------------------------------------------------------
+
+
+def rigid_wall_correct(x: npt.ArrayLike, v: npt.ArrayLike, m: npt.ArrayLike,
+                       point: npt.ArrayLike, normal: npt.ArrayLike) -> WallResult:
+    """Planar, frictionless rigid wall (an infinite-mass master, ALGORITHM.md §5.2).
+
+    The wall is the line through ``point`` with unit normal n̂ = normal/|normal| pointing
+    into the allowed half-plane. A point with d = (x − point)·n̂ < 0 is behind the wall: it
+    is put back on the plane (x′ = x − d n̂) and, if it approaches (v·n̂ < 0), its normal
+    velocity is set to zero (v′ = v − (v·n̂) n̂), removing ΔE = ½ m (v·n̂)². This is the
+    m₁, m₂ → ∞ limit of :func:`slide_line_correct`. A point behind the wall that moves
+    away keeps its velocity (never pull); a point on or in front of the plane is untouched.
+
+    Args:
+        x: (N, 2) positions, m.
+        v: (N, 2) velocities, m/s.
+        m: (N,) masses, kg (only used for the energy).
+        point: (2,) a point of the wall plane, m.
+        normal: (2,) wall normal towards the allowed side (any length > 0).
+
+    Returns:
+        :class:`WallResult` (new arrays) with the (N,) removed kinetic energy, J.
+    """
+    x_ = np.array(x, dtype=np.float64).reshape(-1, 2)
+    v_ = np.array(v, dtype=np.float64).reshape(-1, 2)
+    nrm = np.asarray(normal, dtype=np.float64)
+    length = np.hypot(nrm[0], nrm[1])
+    if not length > 0.0:
+        raise ValueError(f"rigid wall: normal {nrm.tolist()} has no direction")
+    nrm = nrm / length
+    d = (x_ - np.asarray(point, dtype=np.float64)) @ nrm
+    vn = v_ @ nrm
+    contact = d < 0.0
+    push = contact & (vn < 0.0)
+    x_[contact] -= d[contact, None] * nrm
+    v_[push] -= vn[push, None] * nrm
+    with np.errstate(invalid="ignore"):  # inf mass · 0 on untouched points is discarded
+        energy = np.where(push, 0.5 * np.broadcast_to(m, d.shape) * vn * vn, 0.0)
+    return WallResult(x_, v_, energy, contact)
+
+
+# --------------------------------------------------------------------------------------------
+# Geometry: segments, contact search
+# --------------------------------------------------------------------------------------------
+
+
+def segment_geometry(seg_nodes: npt.ArrayLike, node_x: npt.ArrayLike
+                     ) -> tuple[Array, Array, Array]:
+    """Length, unit tangent and outward unit normal of oriented segments.
+
+    Args:
+        seg_nodes: (S, 2) node indices, node 1 → node 2, master body on the left.
+        node_x: (Nn, 2) node positions, m.
+
+    Returns:
+        ``(length, tangent, normal)``: (S,) m, (S, 2), (S, 2) with n = (τ_y, −τ_x).
+    """
+    seg = np.asarray(seg_nodes, dtype=np.int64).reshape(-1, 2)
+    xn = np.asarray(node_x, dtype=np.float64)
+    t = xn[seg[:, 1]] - xn[seg[:, 0]]
+    length = np.hypot(t[:, 0], t[:, 1])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tau = t / length[:, None]
+    return length, tau, np.stack([tau[:, 1], -tau[:, 0]], axis=1)
+
+
+def find_contacts(slave_x: npt.ArrayLike, seg_nodes: npt.ArrayLike, node_x: npt.ArrayLike,
+                  *, depth_fraction: float = DEPTH_FRACTION_DEFAULT,
+                  max_depth: float | None = None, xi_tol: float = XI_TOL_DEFAULT,
+                  slave_node: npt.ArrayLike | None = None) -> Contacts:
+    """Penetrating slave points vs master segments (spatial search, not all pairs).
+
+    A slave p penetrates segment k (x₁ → x₂, length L, outward normal n) when
+    −xi_tol ≤ ξ = (p − x₁)·τ/L ≤ 1 + xi_tol and −D_k ≤ d = (p − x₁)·n < 0, with the depth limit
+    D_k = ``max_depth`` if given, else ``depth_fraction`` · L_k (so points near the far side of
+    a thin body are not grabbed). Candidates come from a k-d tree over segment midpoints and
+    slaves with the radius that bounds such a point's distance to the midpoint,
+    √(((½ + xi_tol) L_max)² + D_max²). A slave behind several segments keeps the one with the
+    smallest depth (ties: lowest segment index). ξ is returned clipped to [0, 1].
+
+    Args:
+        slave_x: (Ns, 2) slave positions, m.
+        seg_nodes: (S, 2) segments, node 1 → node 2, master body on the left.
+        node_x: (Nn, 2) master node positions, m.
+        depth_fraction: depth limit as a fraction of each segment's length, 1.
+        max_depth: absolute depth limit, m (overrides ``depth_fraction``).
+        xi_tol: tolerance on ξ ∈ [0, 1], 1.
+        slave_node: (Ns,) optional node index of each slave in ``node_x`` (−1 for none); a
+            slave is never paired with a segment it is an end node of.
+
+    Returns:
+        :class:`Contacts`, one row per penetrating slave, sorted by slave index.
+    """
+    xsl = np.asarray(slave_x, dtype=np.float64).reshape(-1, 2)
+    seg = np.asarray(seg_nodes, dtype=np.int64).reshape(-1, 2)
+    xn = np.asarray(node_x, dtype=np.float64).reshape(-1, 2)
+    empty = Contacts(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
+    if xsl.shape[0] == 0 or seg.shape[0] == 0:
+        return empty
+    length, tau, nrm = segment_geometry(seg, xn)
+    if not np.all(length > 0.0):
+        k = int(np.flatnonzero(~(length > 0.0))[0])
+        raise ValueError(f"find_contacts: segment {k} (nodes {seg[k].tolist()}) has zero length")
+    dmax = np.full(seg.shape[0], max_depth) if max_depth is not None else depth_fraction * length
+    radius = np.hypot((0.5 + xi_tol) * length.max(), dmax.max()) * (1.0 + 1e-12)
+    x1 = xn[seg[:, 0]]
+    mid = 0.5 * (x1 + xn[seg[:, 1]])
+    cand = cKDTree(mid).sparse_distance_matrix(cKDTree(xsl), radius, output_type="ndarray")
+    ks = cand["i"].astype(np.int64)
+    ps = cand["j"].astype(np.int64)
+    r = xsl[ps] - x1[ks]
+    xi = np.einsum("ij,ij->i", r, tau[ks]) / length[ks]
+    d = np.einsum("ij,ij->i", r, nrm[ks])
+    ok = (xi >= -xi_tol) & (xi <= 1.0 + xi_tol) & (d < 0.0) & (-d <= dmax[ks])
+    if slave_node is not None:
+        sn = np.asarray(slave_node, dtype=np.int64)[ps]
+        ok &= (seg[ks, 0] != sn) & (seg[ks, 1] != sn)
+    ks, ps, xi, depth = ks[ok], ps[ok], xi[ok], -d[ok]
+    if ps.size == 0:
+        return empty
+    order = np.lexsort((ks, depth, ps))  # by slave, then depth, then segment
+    ks, ps, xi, depth = ks[order], ps[order], xi[order], depth[order]
+    first = np.ones(ps.size, dtype=bool)
+    first[1:] = ps[1:] != ps[:-1]
+    return Contacts(ps[first], ks[first], np.clip(xi[first], 0.0, 1.0), depth[first])
+
+
+def boundary_segments(cells: npt.ArrayLike, active: npt.ArrayLike | None = None,
+                      x: npt.ArrayLike | None = None) -> IntArray:
+    """Oriented boundary edges of the active region of a triangle mesh.
+
+    An edge is on the boundary when exactly one active cell uses it. Each edge is returned in
+    the orientation it has in that cell. For counter-clockwise cells the region lies on the
+    left of a → b, so the outward normal is (x_b − x_a) rotated by −90°: n ∝ (Δy, −Δx), the
+    convention of :func:`slide_line_correct` and :func:`find_contacts`. If ``x`` is given,
+    clockwise cells (negative signed area) are flipped first, so any mesh (e.g. DOLFINx's
+    ordering) gives outward normals.
+
+    Args:
+        cells: (n, 3) vertex indices of the triangles.
+        active: (n,) mask of active cells (default: all).
+        x: (Nn, 2) vertex positions, m, to orient the cells counter-clockwise.
+
+    Returns:
+        (S, 2) int64 boundary segments a → b, sorted by (min, max) vertex index.
+    """
+    c = np.asarray(cells, dtype=np.int64).reshape(-1, 3)
+    if active is not None:
+        c = c[np.asarray(active, dtype=bool)]
+    if x is not None:
+        xv = np.asarray(x, dtype=np.float64)
+        e1 = xv[c[:, 1]] - xv[c[:, 0]]
+        e2 = xv[c[:, 2]] - xv[c[:, 0]]
+        cw = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0] < 0.0
+        c = c.copy()
+        c[cw] = c[cw][:, ::-1]
+    if c.shape[0] == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    edges = c[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    lo, hi = edges.min(axis=1), edges.max(axis=1)
+    key = lo * (int(hi.max()) + 1) + hi
+    _, first, counts = np.unique(key, return_index=True, return_counts=True)
+    return edges[first[counts == 1]]

@@ -1,0 +1,85 @@
+"""What a case reports: Taylor L/D/W from the body outline, crater and rod measures.
+
+The outline is the set of boundary edges of the active (not eroded) FE region, gathered
+from all ranks; particles (when present) add their own outline points.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+
+Array = npt.NDArray[np.float64]
+
+
+def gather_boundary_edges(fe, cells_mask=None) -> Array:
+    """Collective. Boundary edges of the selected active cells, (n_edges, 2, 2) in m.
+
+    An edge is on the boundary when exactly one selected cell uses it. Nodes are matched by
+    their global index, so partition boundaries do not show up as edges.
+    """
+    sel = fe.active & ~fe.failed
+    if cells_mask is not None:
+        sel &= cells_mask
+    cells = fe.cells[sel]
+    gid = fe.global_node[cells]
+    xy = fe.x[cells]
+    parts = fe.comm.allgather((gid, xy))
+    gid = np.concatenate([p[0] for p in parts]) if parts else np.zeros((0, 3), np.int64)
+    xy = np.concatenate([p[1] for p in parts]) if parts else np.zeros((0, 3, 2))
+    if gid.shape[0] == 0:
+        return np.zeros((0, 2, 2))
+    a = np.concatenate([gid[:, [0, 1]], gid[:, [1, 2]], gid[:, [2, 0]]])
+    pa = np.concatenate([xy[:, [0, 1]], xy[:, [1, 2]], xy[:, [2, 0]]])
+    key = np.sort(a, axis=1)
+    _, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    return pa[counts[inv.ravel()] == 1]
+
+
+def outline_radius(edges: Array, z: npt.ArrayLike, points: Array | None = None,
+                   point_radius: float = 0.0) -> Array:
+    """The outer radius r(z) of an axisymmetric outline at heights z (m).
+
+    The largest r at which a boundary edge crosses the height z; particles (points, with
+    the half-spacing ``point_radius`` added) within ``point_radius`` of z count too.
+    """
+    z = np.atleast_1d(np.asarray(z, dtype=float))
+    out = np.zeros_like(z)
+    if edges.shape[0]:
+        z0, z1 = edges[:, 0, 1], edges[:, 1, 1]
+        r0, r1 = edges[:, 0, 0], edges[:, 1, 0]
+        lo, hi = np.minimum(z0, z1), np.maximum(z0, z1)
+        dz = np.where(z1 != z0, z1 - z0, 1.0)
+        for k, zk in enumerate(z):
+            hit = (lo <= zk) & (zk <= hi) & (hi > lo)
+            if hit.any():
+                t = (zk - z0[hit]) / dz[hit]
+                out[k] = np.max(r0[hit] + t * (r1[hit] - r0[hit]))
+    if points is not None and points.shape[0]:
+        for k, zk in enumerate(z):
+            near = np.abs(points[:, 1] - zk) <= point_radius
+            if near.any():
+                out[k] = max(out[k], float(points[near, 0].max()) + point_radius)
+    return out
+
+
+def taylor_measures(edges: Array, wall_z: float, L0: float, foot_band: float | None = None,
+                    points: Array | None = None, point_radius: float = 0.0,
+                    n_samples: int = 8) -> dict[str, float]:
+    """Table 1's measures of a Taylor bar (m): final length L, impact-face diameter D,
+    diameter W at 0.2 L₀ from the wall.
+
+    D is measured from the outline, not from one node: it is twice the mean outer radius
+    over the foot band [wall, wall + foot_band] (default 0.02 L₀ ≈ one of the paper's
+    cells), sampled at ``n_samples`` mid-points. A single corner node that slides out along
+    the wall makes a lip thinner than the band and weighs only by its height.
+    """
+    band = 0.02 * L0 if foot_band is None else foot_band
+    zs = [edges[:, :, 1].ravel()] if edges.shape[0] else []
+    if points is not None and points.shape[0]:
+        zs.append(points[:, 1] + point_radius)
+    top = max(float(np.concatenate(zs).max()), wall_z) if zs else wall_z
+    samples = wall_z + (np.arange(n_samples) + 0.5) * band / n_samples
+    D = 2.0 * float(outline_radius(edges, samples, points, point_radius).mean())
+    W = 2.0 * float(outline_radius(edges, [wall_z + 0.2 * L0], points, point_radius)[0])
+    return {"L": top - wall_z, "D": D, "W": W}

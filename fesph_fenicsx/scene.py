@@ -1,0 +1,241 @@
+"""Scenes: bodies, materials, boundary conditions and geometry mode on a DOLFINx mesh.
+
+A scene comes from a gmsh model in memory, a ``.geo``/``.msh`` file, or a DOLFINx mesh with
+its cell and facet ``MeshTags`` (the entry point for users with their own DOLFINx script).
+Physical groups (tags) of cells name bodies; physical groups of facets name boundary
+conditions.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import _dolfinx
+from .materials import Material
+
+GEOMETRY_MODES = ("axisymmetric", "plane_strain")
+
+#: Boundary-condition kinds for facet groups: which velocity components are held at zero.
+BC_KINDS = {
+    "axis": (True, False),  # symmetry axis r = 0: v_r = 0
+    "roller_x": (True, False),  # v_x = 0
+    "roller_y": (False, True),  # v_y = 0
+    "fixed": (True, True),
+}
+
+
+@dataclass(frozen=True)
+class Body:
+    """A body: a material and an initial velocity (m/s)."""
+
+    material: Material
+    velocity: tuple[float, float] = (0.0, 0.0)  # m/s
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.material, Material):
+            raise ValueError(f"Body: field 'material' must be a Material, got {self.material!r}")
+        if len(self.velocity) != 2 or not all(math.isfinite(c) for c in self.velocity):
+            raise ValueError(f"Body: field 'velocity' must be two finite numbers (m/s), "
+                             f"got {self.velocity!r}")
+
+
+@dataclass(frozen=True)
+class RigidWall:
+    """A planar, frictionless, rigid wall: points are kept on the side the normal points to."""
+
+    point: tuple[float, float] = (0.0, 0.0)  # m
+    normal: tuple[float, float] = (0.0, 1.0)  # unit vector, normalised here
+
+    def __post_init__(self) -> None:
+        n = np.asarray(self.normal, dtype=float)
+        norm = float(np.linalg.norm(n))
+        if n.shape != (2,) or not norm > 0 or not math.isfinite(norm):
+            raise ValueError(f"RigidWall: field 'normal' must be a non-zero 2-vector, "
+                             f"got {self.normal!r}")
+        object.__setattr__(self, "normal", (float(n[0] / norm), float(n[1] / norm)))
+
+
+@dataclass
+class Scene:
+    """A validated scene on a DOLFINx mesh.
+
+    Attributes:
+        msh: the DOLFINx mesh (triangles, gdim 2).
+        cell_tags, facet_tags: DOLFINx MeshTags of cells (bodies) and facets (BCs).
+        bodies: cell tag -> Body.
+        body_names: cell tag -> name (for output).
+        boundaries: facet tag -> BC kind (a key of BC_KINDS).
+        mode: geometry mode, "axisymmetric" (x[0] = r >= 0, x[1] = z) or "plane_strain".
+        walls: rigid walls.
+    """
+
+    msh: object
+    cell_tags: object
+    facet_tags: object
+    bodies: dict[int, Body]
+    body_names: dict[int, str]
+    boundaries: dict[int, str] = field(default_factory=dict)
+    mode: str = "axisymmetric"
+    walls: tuple[RigidWall, ...] = ()
+
+    def __post_init__(self) -> None:
+        self.walls = tuple(self.walls)
+        self.validate()
+
+    @property
+    def comm(self):
+        return self.msh.comm
+
+    def validate(self) -> None:
+        """Collective. Raise ValueError naming the offending item (before any time step)."""
+        if self.mode not in GEOMETRY_MODES:
+            raise ValueError(f"Scene: unknown geometry mode {self.mode!r}; "
+                             f"expected one of {GEOMETRY_MODES}")
+        if not _dolfinx.is_triangle_mesh(self.msh) or self.msh.geometry.dim < 2:
+            raise ValueError("Scene: the mesh must be made of triangles (P1 cells in 2D), got "
+                             f"{self.msh.topology.cell_type}")
+        for tag, body in self.bodies.items():
+            if not isinstance(body, Body):
+                raise ValueError(f"Scene: body {self.body_names.get(tag, tag)!r} has no "
+                                 f"material (got {body!r}, expected a Body)")
+        for tag, kind in self.boundaries.items():
+            if kind not in BC_KINDS:
+                raise ValueError(f"Scene: boundary {tag!r} has unknown kind {kind!r}; "
+                                 f"expected one of {sorted(BC_KINDS)}")
+        for w in self.walls:
+            if not isinstance(w, RigidWall):
+                raise ValueError(f"Scene: walls must be RigidWall objects, got {w!r}")
+        comm = self.comm
+        tdim = self.msh.topology.dim
+        n_local = self.msh.topology.index_map(tdim).size_local
+        tagged = np.full(n_local, -1, dtype=np.int64)
+        idx, val = self.cell_tags.indices, self.cell_tags.values
+        own = idx < n_local
+        tagged[idx[own]] = val[own]
+        tags_present = set().union(*comm.allgather(set(np.unique(tagged).tolist())))
+        for tag in self.bodies:
+            count = comm.allreduce(int(np.count_nonzero(tagged == tag)))
+            if count == 0:
+                raise ValueError(f"Scene: physical group {self.body_names.get(tag, tag)!r} "
+                                 f"(tag {tag}) names no cells")
+        missing = sorted(t for t in tags_present if t not in self.bodies and t != -1)
+        if missing:
+            raise ValueError(f"Scene: cell group(s) {missing} have no body/material assigned")
+        untagged = comm.allreduce(int(np.count_nonzero(tagged == -1)))
+        if untagged:
+            raise ValueError(f"Scene: {untagged} cell(s) belong to no physical group/body")
+        for tag in self.boundaries:
+            count = comm.allreduce(int(np.count_nonzero(self.facet_tags.values == tag)))
+            if count == 0:
+                raise ValueError(f"Scene: boundary group {tag!r} names no facets")
+        x = self.msh.geometry.x
+        if self.mode == "axisymmetric" and x.shape[0] and x[:, 0].min() < -1e-12 * max(
+                1.0, float(np.abs(x).max())):
+            raise ValueError("Scene: axisymmetric mode needs x[0] = r >= 0 for every node; "
+                             f"found r = {x[:, 0].min():.6g} m")
+        geo = _dolfinx.geometry_dofs(self.msh)[:n_local]
+        p = x[geo][:, :, :2]
+        area2 = ((p[:, 1, 0] - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1])
+                 - (p[:, 2, 0] - p[:, 0, 0]) * (p[:, 1, 1] - p[:, 0, 1]))
+        scale = np.max(np.abs(p - p[:, :1]), axis=(1, 2)) ** 2 if n_local else np.zeros(0)
+        bad = np.flatnonzero(np.abs(area2) <= 1e-12 * scale)
+        if comm.allreduce(bad.size):
+            msg = (f"cell {int(bad[0])} at {p[bad[0]].mean(axis=0)} m has zero area"
+                   if bad.size else "")
+            msgs = [m for m in comm.allgather(msg) if m]
+            raise ValueError(f"Scene: degenerate (zero-area) cell: {msgs[0]}")
+
+    def cell_body_tags(self):
+        """Body tag of every local (owned) cell."""
+        n_local = self.msh.topology.index_map(self.msh.topology.dim).size_local
+        tagged = np.full(n_local, -1, dtype=np.int64)
+        own = self.cell_tags.indices < n_local
+        tagged[self.cell_tags.indices[own]] = self.cell_tags.values[own]
+        return tagged
+
+    # -- constructors ---------------------------------------------------------------------
+    @classmethod
+    def from_dolfinx(cls, msh, cell_tags, facet_tags, bodies: dict, boundaries: dict | None
+                     = None, mode: str = "axisymmetric", walls=(), names: dict | None = None
+                     ) -> Scene:
+        """A scene from a DOLFINx mesh and MeshTags.
+
+        Args:
+            bodies: cell tag (int) or name (with ``names``) -> Body.
+            boundaries: facet tag (int) or name -> BC kind.
+            names: physical-group name -> tag, to allow names as keys.
+        """
+        names = dict(names or {})
+
+        def key(k, what):
+            if isinstance(k, str):
+                if k not in names:
+                    raise ValueError(f"Scene: {what} {k!r} is not a physical group of the mesh "
+                                     f"(known: {sorted(names)})")
+                return int(names[k])
+            return int(k)
+
+        inv = {v: k for k, v in names.items()}
+        body_map = {key(k, "body"): b for k, b in bodies.items()}
+        bc_map = {key(k, "boundary"): kind for k, kind in (boundaries or {}).items()}
+        body_names = {t: inv.get(t, f"body{t}") for t in body_map}
+        if facet_tags is None:
+            facet_tags = _dolfinx.meshtags(msh, msh.topology.dim - 1, [], [])
+        return cls(msh, cell_tags, facet_tags, body_map, body_names, bc_map, mode, walls)
+
+    @classmethod
+    def from_gmsh(cls, model, comm, bodies: dict, boundaries: dict | None = None,
+                  mode: str = "axisymmetric", walls=(), rank: int = 0) -> Scene:
+        """Collective. A scene from a meshed gmsh model living on ``rank``."""
+        names = None
+        if comm.rank == rank:
+            names = {model.getPhysicalName(d, t): t for d, t in model.getPhysicalGroups()}
+            if model.mesh.getElements(2)[0] is None or not len(model.mesh.getElements(2)[0]):
+                model.mesh.generate(2)
+        names = comm.bcast(names, root=rank)
+        msh, ct, ft = _dolfinx.model_to_mesh(model, comm, rank, gdim=2)
+        return cls.from_dolfinx(msh, ct, ft, bodies, boundaries, mode, walls, names)
+
+    @classmethod
+    def from_file(cls, path: str | Path, comm, bodies: dict, boundaries: dict | None = None,
+                  mode: str = "axisymmetric", walls=(), parameters: dict | None = None,
+                  rank: int = 0) -> Scene:
+        """Collective. A scene from a gmsh ``.geo`` script (meshed here) or ``.msh`` file."""
+        path = Path(path)
+        if not comm.bcast(path.is_file() if comm.rank == rank else None, root=rank):
+            raise FileNotFoundError(f"Scene: mesh file {str(path)!r} does not exist")
+        with gmsh_session(comm, rank) as gmsh:
+            if comm.rank == rank:
+                for k, v in (parameters or {}).items():
+                    gmsh.onelab.setNumber(f"Parameters/{k}", [float(v)])
+                gmsh.open(str(path))
+                if path.suffix == ".geo":
+                    gmsh.model.mesh.generate(2)
+            return cls.from_gmsh(gmsh.model if comm.rank == rank else None, comm, bodies,
+                                 boundaries, mode, walls, rank)
+
+
+@contextlib.contextmanager
+def gmsh_session(comm, rank: int = 0):
+    """Initialise gmsh on ``rank`` (quietly) if needed and finalise it afterwards."""
+    import gmsh
+
+    started = False
+    if comm.rank == rank:
+        # gmsh < 4.9 has no isInitialized(): there we always own the session.
+        running = gmsh.isInitialized() if hasattr(gmsh, "isInitialized") else False
+        if not running:
+            gmsh.initialize()
+            started = True
+    if comm.rank == rank:
+        gmsh.option.setNumber("General.Terminal", 0)
+    try:
+        yield gmsh
+    finally:
+        if started:
+            gmsh.finalize()

@@ -1,0 +1,939 @@
+"""SPH particles, kernel, neighbour search and the corrected derivative (ALGORITHM.md §2.3, §3.2).
+
+What is here:
+
+- :class:`ParticleSet`: struct-of-arrays particle storage with geometric capacity growth, so
+  FE cells can be converted into particles during a run (paper §3.1) without reallocating
+  every step. Every field is exposed as a view of the first ``n`` rows.
+- :func:`kernel_W`, :func:`kernel_gradW`: the 2D cubic B-spline, support 2h.
+- :class:`NeighbourSearch`: ``scipy.spatial.cKDTree`` candidate pairs with a Verlet skin over
+  an *extended* point set = real particles + mirrors across r = 0 (axisymmetric) + ghost
+  points (active FE cells, ALGORITHM.md §5.1) + mirrors of ghosts. A pair is kept only if at
+  least one side is a real particle; ghosts and mirrors take part in the sums of real
+  particles but receive nothing.
+- :func:`compute_rates`: the single entry point. Corrected velocity gradient (paper eq. 1,
+  Chen–Beraun–Jih) → D, W, continuity dρ/dt = −ρ tr D; momentum in the symmetric
+  (momentum-conserving) form or in the paper's corrected form; Monaghan artificial viscosity
+  and its heating; the energy rate consistent with the symmetric form.
+- :func:`smoothing_length` (paper eq. 2) and :func:`particle_time_steps`.
+
+Conventions: SI units; positions/velocities (n, 2) with index 0 = x (or r ≥ 0), 1 = y (or z);
+tensors (n, 3, 3) with index 2 = out of plane (θ in axisymmetric). In axisymmetric mode a
+particle is a ring: ``m`` is the ring mass (it includes 2πr) and the 2D sums use the planar
+volume V = m/(2π r ρ) and planar mass m' = ρ V = m/(2π r); in plane strain m is the mass per
+unit thickness and V = m/ρ.
+
+Performance, measured (2-core container, numpy 1.24, numba 0.56, scipy 1.10) on a jittered
+square lattice, h = 1.3 × spacing, ≈ 11 candidate and ≈ 10 active pairs per particle; µs per
+particle per call, mean of 20 calls, symmetric / corrected momentum form::
+
+    mode          n       cKDTree build   rates, list reused (numpy)   (numba)
+    plane_strain  1 000   1.3-2.5         4.3 / 4.3                    1.1 / 1.3
+    plane_strain  10 000  1.3-1.5         4.0 / 5.4                    1.1 / 1.4
+    axisymmetric  1 000   1.5-1.6         2.9 / 3.6                    1.2 / 1.7
+    axisymmetric  10 000  1.4-2.0         5.3 / 6.1                    1.6 / 2.8
+
+"rates" is the whole :func:`compute_rates` (Verlet check + distance filter + extended arrays
++ pair sums + A⁻¹, D, W, momentum, energy). With numba the pair sums cost only ≈ 0.3 µs per
+particle; the rest is NumPy bookkeeping (the candidate distance filter ≈ 0.6 µs). The NumPy
+backend spends ≈ 3-4 µs per particle in ``np.bincount`` scatter-adds. Numba is therefore the
+default backend (≈ 3.5× faster; 1-3 µs per particle at 10 000, under the 5 µs target); the
+NumPy backend is kept as the readable reference and is tested to agree to round-off. A list
+rebuild adds the build column on the steps that need it (with skin 0.1, R = 2.2 max h, a
+rebuild is needed once some particle has moved 0.1 max h).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+from scipy.spatial import cKDTree
+
+from .constitutive import PointState
+
+Array = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+GeometryMode = Literal["axisymmetric", "plane_strain"]
+GEOMETRY_MODES = ("axisymmetric", "plane_strain")
+
+#: Exponent ν of eq. (2), h = h₀(ρ₀/ρ)^(1/ν): rings in (r, z) fill 3D volume (ALGORITHM.md §3.2).
+NU = {"axisymmetric": 3.0, "plane_strain": 2.0}
+
+_TWO_PI = 2.0 * np.pi
+
+
+def _check_mode(mode: str) -> None:
+    if mode not in GEOMETRY_MODES:
+        raise ValueError(f"geometry mode must be one of {GEOMETRY_MODES}, got {mode!r}")
+
+
+# --------------------------------------------------------------------------------------------
+# Options
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SPHOptions:
+    """Settings of the SPH rate evaluation (ALGORITHM.md §2.3, §3.2).
+
+    Attributes:
+        momentum_form: ``"symmetric"``: dvᵢ/dt = Σⱼ m′ⱼ(σᵢ/ρᵢ² + σⱼ/ρⱼ² − Πᵢⱼ I)·∇ᵢWᵢⱼ
+            (+ hoop terms), momentum-conserving; ``"corrected"``: dvᵢ/dt = (∇·σ)ᵢ/ρᵢ with
+            the corrected derivative of eq. (1) applied to σⱼ − σᵢ (+ hoop + viscosity).
+            Default symmetric: ALGORITHM.md §3.2 reports the corrected form unstable in the
+            Taylor case 1–2 µs after impact.
+        alpha: Monaghan linear viscosity coefficient α, 1 (§2.3 [choice] 1).
+        beta: Monaghan quadratic viscosity coefficient β, 1 (§2.3 [choice] 2).
+        eps_visc: regulariser of μᵢⱼ, the 0.01 in |xᵢⱼ|² + 0.01 h̄², 1.
+        skin: Verlet skin as a fraction of the largest support radius, 1. The candidate list
+            radius is R = κ·max(h)·(1 + skin).
+        support: kernel support factor κ (support radius = κh), 1. The cubic B-spline has
+            support 2h; κ ≠ 2 rescales it, W(r; κh/2).
+        cond_tol: A is replaced by the identity (uncorrected sum) when
+            |det A| / (½‖A‖_F²) < cond_tol (the ratio is 2σ₁σ₂/(σ₁² + σ₂²): 1 for A ∝ I,
+            0 for rank-deficient A), or ‖A‖_F < 1e-8, 1.
+        r_min_factor: in axisymmetric mode r is replaced by max(r, r_min_factor·h) in the
+            planar volume m/(2πrρ), the hoop rate v_r/r and the hoop forces, 1.
+        backend: ``"numba"`` (default, faster, see module docstring) or ``"numpy"``.
+    """
+
+    momentum_form: Literal["symmetric", "corrected"] = "symmetric"
+    alpha: float = 1.0  # 1
+    beta: float = 2.0  # 1
+    eps_visc: float = 0.01  # 1
+    skin: float = 0.1  # 1, fraction of the support radius
+    support: float = 2.0  # 1, support radius / h
+    cond_tol: float = 1.0e-2  # 1
+    r_min_factor: float = 0.05  # 1, fraction of h
+    backend: Literal["numpy", "numba"] = "numba"
+
+    def __post_init__(self) -> None:
+        if self.momentum_form not in ("symmetric", "corrected"):
+            raise ValueError(
+                "SPHOptions: field 'momentum_form' must be 'symmetric' or 'corrected', "
+                f"got {self.momentum_form!r}")
+        if self.backend not in ("numpy", "numba"):
+            raise ValueError(
+                f"SPHOptions: field 'backend' must be 'numpy' or 'numba', got {self.backend!r}")
+        for name in ("alpha", "beta", "skin"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value >= 0.0):
+                raise ValueError(f"SPHOptions: field {name!r} must be finite and >= 0, "
+                                 f"got {value!r}")
+        for name in ("eps_visc", "support", "r_min_factor"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0.0):
+                raise ValueError(f"SPHOptions: field {name!r} must be finite and > 0, "
+                                 f"got {value!r}")
+        if not (0.0 <= self.cond_tol < 1.0):
+            raise ValueError(f"SPHOptions: field 'cond_tol' must be in [0, 1), "
+                             f"got {self.cond_tol!r}")
+
+
+# --------------------------------------------------------------------------------------------
+# Particle storage
+# --------------------------------------------------------------------------------------------
+
+# name: (trailing shape, dtype, description with units)
+_FIELDS: dict[str, tuple[tuple[int, ...], type, str]] = {
+    "mat": ((), np.int64, "material index into the scene's material list"),
+    "body": ((), np.int64, "body index"),
+    "id": ((), np.int64, "unique particle id (running counter, never reused)"),
+    "source": ((), np.int64, "FE cell the particle came from, -1 if none"),
+    "m": ((), np.float64, "mass, kg (axisymmetric: ring mass incl. 2πr; plane: kg/m)"),
+    "rho": ((), np.float64, "density, kg/m³"),
+    "rho0": ((), np.float64, "reference density of eq. (2), kg/m³"),
+    "x": ((2,), np.float64, "position (x or r, y or z), m"),
+    "v": ((2,), np.float64, "velocity, m/s"),
+    "sdev": ((3, 3), np.float64, "deviatoric Cauchy stress, Pa"),
+    "p": ((), np.float64, "pressure (EOS, without q), Pa"),
+    "q": ((), np.float64, "artificial bulk viscosity pressure, Pa"),
+    "e": ((), np.float64, "specific internal energy, J/kg"),
+    "eps_p": ((), np.float64, "equivalent plastic strain, 1"),
+    "h": ((), np.float64, "smoothing length, m"),
+    "h0": ((), np.float64, "reference smoothing length of eq. (2), m"),
+    "c": ((), np.float64, "sound speed used by the artificial viscosity and dt, m/s"),
+}
+
+
+def _field_property(name: str, doc: str) -> property:
+    def getter(self: ParticleSet) -> np.ndarray:
+        return self._buf[name][: self.n]
+
+    def setter(self: ParticleSet, value: npt.ArrayLike) -> None:
+        self._buf[name][: self.n] = value
+
+    return property(getter, setter, doc=f"{doc}; view of the first n rows.")
+
+
+@dataclass(eq=False)
+class ParticleSet:
+    """SPH particles as a struct of arrays with capacity-based storage.
+
+    Every field of ``_FIELDS`` (mat, body, id, source, m, rho, rho0, x, v, sdev, p, q, e,
+    eps_p, h, h0, c) is a property returning a *view* of the first ``n`` rows of a buffer of
+    length ``capacity``; assigning to it copies into the buffer. :meth:`append` grows the
+    buffers geometrically (×2), so appending k particles costs O(k) amortised. Views taken
+    before an append that grows the capacity refer to the old buffers: take them again.
+    """
+
+    n: int = 0
+    capacity: int = 0
+    next_id: int = 0
+    _buf: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
+
+    def __post_init__(self) -> None:
+        if not self._buf:
+            self._allocate(self.capacity)
+
+    def _allocate(self, capacity: int) -> None:
+        new = {}
+        for name, (shape, dtype, _) in _FIELDS.items():
+            arr = np.zeros((capacity, *shape), dtype=dtype)
+            if name in self._buf:
+                arr[: self.n] = self._buf[name][: self.n]
+            new[name] = arr
+        self._buf = new
+        self.capacity = capacity
+
+    def reserve(self, capacity: int) -> None:
+        """Make room for at least ``capacity`` particles (keeps the data)."""
+        if capacity > self.capacity:
+            self._allocate(max(capacity, 2 * self.capacity, 16))
+
+    def __len__(self) -> int:
+        return self.n
+
+    def append(self, *, m: npt.ArrayLike, rho: npt.ArrayLike, rho0: npt.ArrayLike,
+               x: npt.ArrayLike, v: npt.ArrayLike, h: npt.ArrayLike, h0: npt.ArrayLike,
+               mat: npt.ArrayLike = 0, body: npt.ArrayLike = 0,
+               sdev: npt.ArrayLike | None = None, p: npt.ArrayLike = 0.0,
+               q: npt.ArrayLike = 0.0, e: npt.ArrayLike = 0.0, eps_p: npt.ArrayLike = 0.0,
+               c: npt.ArrayLike = 0.0, source: npt.ArrayLike = -1) -> IntArray:
+        """Append k particles (e.g. converted FE cells, paper §3.1) and return their indices.
+
+        Args:
+            m: (k,) mass, kg (axisymmetric: ring mass including 2πr).
+            rho: (k,) density, kg/m³. rho0: (k,) reference density of eq. (2), kg/m³.
+            x: (k, 2) position, m (axisymmetric: r ≥ 0). v: (k, 2) velocity, m/s.
+            h: (k,) smoothing length, m. h0: (k,) reference smoothing length, m.
+            mat, body: material and body index. sdev: (k, 3, 3) deviatoric stress, Pa
+                (default 0). p, q: pressure and viscosity, Pa. e: J/kg. eps_p: 1.
+            c: sound speed, m/s. source: FE cell index or −1.
+            Scalars broadcast to k.
+
+        Raises:
+            ValueError: naming the field, for non-positive or non-finite m, rho, rho0, h, h0,
+                non-finite x or v, or shapes that do not match.
+        """
+        x = np.atleast_2d(np.asarray(x, dtype=np.float64))
+        k = x.shape[0]  # the number of new particles is set by the positions
+        values: dict[str, np.ndarray] = {}
+        given = dict(m=m, rho=rho, rho0=rho0, x=x, v=v, h=h, h0=h0, mat=mat, body=body,
+                     sdev=np.zeros((k, 3, 3)) if sdev is None else sdev, p=p, q=q, e=e,
+                     eps_p=eps_p, c=c, source=source)
+        for name, val in given.items():
+            shape, dtype, _ = _FIELDS[name]
+            try:
+                values[name] = np.broadcast_to(np.asarray(val, dtype=dtype), (k, *shape))
+            except ValueError as err:
+                raise ValueError(f"ParticleSet.append: field {name!r} has shape "
+                                 f"{np.shape(val)}, expected {(k, *shape)}") from err
+        for name in ("m", "rho", "rho0", "h", "h0"):
+            bad = ~(np.isfinite(values[name]) & (values[name] > 0.0))
+            if np.any(bad):
+                i = int(np.flatnonzero(bad)[0])
+                raise ValueError(f"ParticleSet.append: field {name!r} must be finite and > 0, "
+                                 f"got {values[name][i]!r} for new particle {i}")
+        for name in ("x", "v", "sdev", "p", "q", "e", "eps_p", "c"):
+            if not np.all(np.isfinite(values[name])):
+                raise ValueError(f"ParticleSet.append: field {name!r} must be finite")
+        values["id"] = np.arange(self.next_id, self.next_id + k, dtype=np.int64)
+        self.reserve(self.n + k)
+        sl = slice(self.n, self.n + k)
+        for name, val in values.items():
+            self._buf[name][sl] = val
+        self.n += k
+        self.next_id += k
+        return np.arange(sl.start, sl.stop, dtype=np.int64)
+
+    def remove(self, idx: npt.ArrayLike) -> None:
+        """Delete particles ``idx`` (order of the others is kept)."""
+        keep = np.ones(self.n, dtype=bool)
+        keep[np.asarray(idx, dtype=np.int64)] = False
+        k = int(keep.sum())
+        for name in _FIELDS:
+            self._buf[name][:k] = self._buf[name][: self.n][keep]
+        self.n = k
+
+    def cauchy(self, with_q: bool = True) -> Array:
+        """σ = −(p + q) I + s, (n, 3, 3), Pa."""
+        sig = self.sdev.copy()
+        ptot = self.p + self.q if with_q else self.p
+        for a in range(3):
+            sig[:, a, a] -= ptot
+        return sig
+
+    def planar_volume(self, mode: GeometryMode, r_min: Array | float = 0.0) -> Array:
+        """Planar volume used in the 2D sums, m² (:func:`planar_volume`)."""
+        return planar_volume(self.m, self.rho, self.x, mode, r_min)
+
+    def point_state(self) -> PointState:
+        """A :class:`~fesph_fenicsx.constitutive.PointState` of *views* (updated in place)."""
+        return PointState(rho=self.rho, e=self.e, p=self.p, sdev=self.sdev, eps_p=self.eps_p,
+                          q=self.q)
+
+    def update_smoothing_length(self, mode: GeometryMode) -> None:
+        """h ← h₀(ρ₀/ρ)^(1/ν) (paper eq. 2), in place."""
+        self.h = smoothing_length(self.h0, self.rho0, self.rho, mode)
+
+
+# The field properties (documented in _FIELDS) are attached here so there is one list.
+for _name, (_shape, _dtype, _doc) in _FIELDS.items():
+    setattr(ParticleSet, _name, _field_property(_name, _doc))
+del _name, _shape, _dtype, _doc
+
+
+@dataclass
+class GhostSet:
+    """Ghost ("virtual") points: active FE cells near the interface (ALGORITHM.md §5.1).
+
+    They take part in the sums of real particles and receive nothing. Shapes as in
+    :class:`ParticleSet`; all arrays (k,) or (k, 2) or (k, 3, 3).
+
+    Attributes:
+        x: position (cell centroid / node mean), m. v: velocity (node mean), m/s.
+        m: mass, kg (axisymmetric: ring mass). rho: density m/V of the cell, kg/m³.
+        h: smoothing length, m. c: sound speed, m/s.
+        sdev: deviatoric stress, Pa. p: pressure, Pa. q: viscosity pressure, Pa.
+        ids: optional identity (e.g. FE cell indices). The neighbour list is rebuilt when
+            the ids (or, without ids, the number of ghosts) change.
+    """
+
+    x: Array
+    v: Array
+    m: Array
+    rho: Array
+    h: Array
+    c: Array
+    sdev: Array
+    p: Array
+    q: Array | None = None
+    ids: IntArray | None = None
+
+    def __post_init__(self) -> None:
+        k = np.shape(self.x)[0]
+        if self.q is None:
+            self.q = np.zeros(k)
+        for name in ("m", "rho", "h"):
+            if np.any(~(np.asarray(getattr(self, name)) > 0.0)):
+                raise ValueError(f"GhostSet: field {name!r} must be > 0")
+
+    def __len__(self) -> int:
+        return int(np.shape(self.x)[0])
+
+    def cauchy(self) -> Array:
+        sig = np.array(self.sdev, dtype=np.float64, copy=True)
+        for a in range(3):
+            sig[:, a, a] -= self.p + self.q
+        return sig
+
+
+def planar_volume(m: Array, rho: Array, x: Array, mode: GeometryMode,
+                  r_min: Array | float = 0.0) -> Array:
+    """Planar volume of the 2D sums, m².
+
+    Axisymmetric: V = m / (2π max(r, r_min) ρ) (a ring of mass m at radius r);
+    plane strain: V = m/ρ (m per unit thickness).
+    """
+    _check_mode(mode)
+    if mode == "axisymmetric":
+        return m / (_TWO_PI * np.maximum(x[:, 0], r_min) * rho)
+    return m / rho
+
+
+def smoothing_length(h0: Array, rho0: Array, rho: Array, mode: GeometryMode) -> Array:
+    """Paper eq. (2): h = h₀ (ρ₀/ρ)^(1/ν), ν = 3 axisymmetric, 2 plane strain (m)."""
+    _check_mode(mode)
+    return h0 * (rho0 / rho) ** (1.0 / NU[mode])
+
+
+def particle_time_steps(h: Array, c: Array, v: Array) -> Array:
+    """Per-particle time-step limit dtᵢ = hᵢ / (cᵢ + |vᵢ|), s.
+
+    The solver takes Δt = CFL · min over particles (and FE cells), ALGORITHM.md §3.1.
+    """
+    return h / (c + np.sqrt(np.einsum("ni,ni->n", v, v)) + 1.0e-300)
+
+
+# --------------------------------------------------------------------------------------------
+# Kernel
+# --------------------------------------------------------------------------------------------
+
+
+def kernel_W(r: Array, h: Array) -> Array:
+    """2D cubic B-spline W(r, h), 1/m², support 2h.
+
+    With q = r/h and σ = 10/(7πh²): W = σ(1 − 3/2 q² + 3/4 q³) for q < 1,
+    σ/4 (2 − q)³ for 1 ≤ q < 2, 0 otherwise (Monaghan & Lattanzio 1985).
+    """
+    q = r / h
+    sig = 10.0 / (7.0 * np.pi * h * h)
+    w = np.where(q < 1.0, 1.0 - 1.5 * q * q + 0.75 * q**3, 0.25 * (2.0 - q) ** 3)
+    return np.where(q < 2.0, sig * w, 0.0)
+
+
+def kernel_dWdr(r: Array, h: Array) -> Array:
+    """dW/dr of :func:`kernel_W`, 1/m³: σ/h(−3q + 9/4 q²) for q < 1, −3σ/(4h)(2 − q)² for
+    1 ≤ q < 2, 0 otherwise."""
+    q = r / h
+    sig = 10.0 / (7.0 * np.pi * h * h)
+    dw = np.where(q < 1.0, -3.0 * q + 2.25 * q * q, -0.75 * (2.0 - q) ** 2)
+    return np.where(q < 2.0, sig / h * dw, 0.0)
+
+
+def kernel_gradW(dx: Array, h: Array) -> Array:
+    """∇ᵢWᵢⱼ = dW/dr · xᵢⱼ/|xᵢⱼ| for xᵢⱼ = xᵢ − xⱼ of shape (k, 2), 1/m³ (0 at r = 0)."""
+    r = np.sqrt(np.einsum("ki,ki->k", dx, dx))
+    f = np.where(r > 0.0, kernel_dWdr(r, h) / np.where(r > 0.0, r, 1.0), 0.0)
+    return dx * f[:, None]
+
+
+# --------------------------------------------------------------------------------------------
+# Neighbour search
+# --------------------------------------------------------------------------------------------
+
+
+class NeighbourSearch:
+    """Verlet-skin candidate pairs over the extended point set (real + mirrors + ghosts).
+
+    Extended indexing: [0, n) real particles, then mirrors of real particles, then ghosts,
+    then mirrors of ghosts. At a build, cKDTree.query_pairs(R) with R = κ·max(h)·(1 + skin)
+    gives the candidate pairs i < j; pairs with no real side are dropped (real points come
+    first, so i < n). Mirrors (axisymmetric) are made for every real or ghost point with
+    r < R at build time.
+
+    The list is reused while 2·d_max + κ·max(h_now) ≤ R, d_max the largest displacement of
+    a real or ghost point since the build: then every pair with |xᵢⱼ| < κ h_ij now was
+    within R at the build, and every point that now needs a mirror (r < κ max h) had one.
+    It is rebuilt when that fails or when n, the ghosts (ids or count) or the mode change.
+
+    Attributes:
+        n_builds: number of tree builds. n_calls: number of :meth:`update` calls.
+        t_build: time spent in builds, s.
+    """
+
+    def __init__(self, support: float = 2.0, skin: float = 0.1):
+        if not support > 0.0:
+            raise ValueError(f"NeighbourSearch: 'support' must be > 0, got {support!r}")
+        if not skin >= 0.0:
+            raise ValueError(f"NeighbourSearch: 'skin' must be >= 0, got {skin!r}")
+        self.support = float(support)
+        self.skin = float(skin)
+        self.n_builds = 0
+        self.n_calls = 0
+        self.t_build = 0.0
+        self._key: tuple | None = None
+        self.radius = 0.0
+        self.mirror_real: IntArray = np.zeros(0, dtype=np.int64)
+        self.mirror_ghost: IntArray = np.zeros(0, dtype=np.int64)
+        self.pairs_i: IntArray = np.zeros(0, dtype=np.int64)
+        self.pairs_j: IntArray = np.zeros(0, dtype=np.int64)
+        self._x_real0 = np.zeros((0, 2))
+        self._x_ghost0 = np.zeros((0, 2))
+
+    @property
+    def n_candidates(self) -> int:
+        return int(self.pairs_i.shape[0])
+
+    def _needs_build(self, key: tuple, x_real: Array, h_real: Array, x_ghost: Array,
+                     h_ghost: Array) -> bool:
+        if key != self._key:
+            return True
+        d2 = 0.0
+        if x_real.shape[0]:
+            d = x_real - self._x_real0
+            d2 = float(np.max(np.einsum("ni,ni->n", d, d)))
+        if x_ghost.shape[0]:
+            d = x_ghost - self._x_ghost0
+            d2 = max(d2, float(np.max(np.einsum("ni,ni->n", d, d))))
+        hmax = max(float(h_real.max(initial=0.0)), float(h_ghost.max(initial=0.0)))
+        return 2.0 * np.sqrt(d2) + self.support * hmax > self.radius
+
+    def update(self, x_real: Array, h_real: Array, mode: GeometryMode,
+               x_ghost: Array | None = None, h_ghost: Array | None = None,
+               ghost_ids: IntArray | None = None) -> bool:
+        """Rebuild the candidate list if needed; return True if it was rebuilt."""
+        _check_mode(mode)
+        self.n_calls += 1
+        x_ghost = np.zeros((0, 2)) if x_ghost is None else x_ghost
+        h_ghost = np.zeros(0) if h_ghost is None else h_ghost
+        n, ng = x_real.shape[0], x_ghost.shape[0]
+        gid = None if ghost_ids is None else np.asarray(ghost_ids).tobytes()
+        key = (mode, n, ng, gid)
+        if not self._needs_build(key, x_real, h_real, x_ghost, h_ghost):
+            return False
+        t0 = time.perf_counter()
+        hmax = max(float(h_real.max(initial=0.0)), float(h_ghost.max(initial=0.0)))
+        self.radius = self.support * hmax * (1.0 + self.skin)
+        if mode == "axisymmetric":
+            self.mirror_real = np.flatnonzero(x_real[:, 0] < self.radius)
+            self.mirror_ghost = np.flatnonzero(x_ghost[:, 0] < self.radius)
+        else:
+            self.mirror_real = np.zeros(0, dtype=np.int64)
+            self.mirror_ghost = np.zeros(0, dtype=np.int64)
+        xe = self.extended(x_real, x_ghost)
+        if xe.shape[0] > 1 and self.radius > 0.0:
+            pairs = cKDTree(xe).query_pairs(self.radius, output_type="ndarray")
+            pairs = pairs[pairs[:, 0] < n] if pairs.size else np.zeros((0, 2), np.int64)
+        else:
+            pairs = np.zeros((0, 2), dtype=np.int64)
+        order = np.lexsort((pairs[:, 1], pairs[:, 0]))  # sorted by i: cache-friendly scatter
+        self.pairs_i = np.ascontiguousarray(pairs[order, 0], dtype=np.int64)
+        self.pairs_j = np.ascontiguousarray(pairs[order, 1], dtype=np.int64)
+        self._x_real0 = x_real.copy()
+        self._x_ghost0 = x_ghost.copy()
+        self._key = key
+        self.n_builds += 1
+        self.t_build += time.perf_counter() - t0
+        return True
+
+    def extended(self, a_real: np.ndarray, a_ghost: np.ndarray,
+                 mirror: Literal["position", "vector", "tensor", "scalar"] = "position"
+                 ) -> np.ndarray:
+        """Concatenate real, mirrored real, ghost, mirrored ghost values of one field.
+
+        ``mirror`` says how a value is reflected across r = 0 (R = diag(−1, 1, 1)):
+        position/vector: first component negated; tensor: RσR (σ_rz, σ_rθ negated);
+        scalar: unchanged.
+        """
+        mr, mg = a_real[self.mirror_real], a_ghost[self.mirror_ghost]
+        if mirror in ("position", "vector"):
+            mr = mr.copy()
+            mg = mg.copy()
+            mr[:, 0] *= -1.0
+            mg[:, 0] *= -1.0
+        elif mirror == "tensor":
+            mr = mr.copy()
+            mg = mg.copy()
+            for t in (mr, mg):
+                t[:, 0, 1:] *= -1.0
+                t[:, 1:, 0] *= -1.0
+        return np.concatenate([a_real, mr, a_ghost, mg])
+
+    def active_pairs(self, xe: Array, he: Array
+                     ) -> tuple[IntArray, IntArray, Array, Array]:
+        """Candidate pairs with |xᵢⱼ| < κ h_ij, h_ij = (hᵢ + hⱼ)/2.
+
+        Returns:
+            (i, j, xᵢⱼ = xᵢ − xⱼ (k, 2) in m, h_ij (k,) in m), extended indexing, i < j, i real.
+        """
+        i, j = self.pairs_i, self.pairs_j
+        dx = xe[i] - xe[j]
+        hij = 0.5 * (he[i] + he[j])
+        r2 = np.einsum("ki,ki->k", dx, dx)
+        keep = r2 < (self.support * hij) ** 2
+        return i[keep], j[keep], dx[keep], hij[keep]
+
+
+def brute_force_pairs(x: Array, h: Array, support: float = 2.0) -> IntArray:
+    """O(N²) reference: all i < j with |xᵢ − xⱼ| < κ(hᵢ + hⱼ)/2, shape (k, 2) (tests only)."""
+    d = x[:, None, :] - x[None, :, :]
+    r2 = np.einsum("ijk,ijk->ij", d, d)
+    hij = 0.5 * (h[:, None] + h[None, :])
+    i, j = np.nonzero(np.triu(r2 < (support * hij) ** 2, k=1))
+    return np.stack([i, j], axis=1).astype(np.int64)
+
+
+# --------------------------------------------------------------------------------------------
+# Pair sums (the hot loop): NumPy (bincount scatter) and Numba backends, same results
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _PairSums:
+    """Per-real-particle sums over pairs (see :func:`_pair_sums_numpy` for the formulas)."""
+
+    A: Array  # (n, 2, 2) Σⱼ Vⱼ (xⱼ − xᵢ) ⊗ ∇ᵢWᵢⱼ, 1
+    Gv: Array  # (n, 2, 2) Σⱼ Vⱼ (vⱼ − vᵢ) ⊗ ∇ᵢWᵢⱼ, 1/s
+    Gs: Array  # (n, 3, 2) Σⱼ Vⱼ (σⱼ − σᵢ) ⊗ ∇ᵢWᵢⱼ for (rr, zz, rz), Pa/m (corrected form)
+    Fs: Array  # (n, 2) Σⱼ m′ⱼ (σᵢ/ρᵢ² + σⱼ/ρⱼ²)·∇ᵢWᵢⱼ, m/s²
+    Fv: Array  # (n, 2) −Σⱼ m′ⱼ Πᵢⱼ ∇ᵢWᵢⱼ, m/s²
+    es: Array  # (n,) −½ Σⱼ m′ⱼ vᵢⱼ·(σᵢ/ρᵢ² + σⱼ/ρⱼ²)·∇ᵢWᵢⱼ, W/kg
+    ev: Array  # (n,) ½ Σⱼ m′ⱼ Πᵢⱼ vᵢⱼ·∇ᵢWᵢⱼ ≥ 0, W/kg
+
+
+def _pair_sums_numpy(i: IntArray, j: IntArray, n: int, dx: Array, hij: Array, kappa: float,
+                     Ve: Array, mpe: Array, rhoe: Array, ve: Array, se: Array, ce: Array,
+                     alpha: float, beta: float, eps: float, corrected: bool) -> _PairSums:
+    """Pair sums by vectorised pair arrays and ``np.bincount`` scatter-adds.
+
+    For a pair (i, j), xᵢⱼ = xᵢ − xⱼ, vᵢⱼ = vᵢ − vⱼ, g = ∇ᵢWᵢⱼ(xᵢⱼ, κh_ij/2) = −∇ⱼWⱼᵢ:
+
+    - A: i gains −Vⱼ xᵢⱼ⊗g, j gains −Vᵢ xᵢⱼ⊗g (both are V_other (x_other − x_self)⊗∇_self W);
+    - G_f: i and j both gain V_other (fⱼ − fᵢ) ⊗ g;
+    - momentum: i gains m′ⱼ (Tᵢⱼ − Πᵢⱼ I) g, j gains −m′ᵢ (Tᵢⱼ − Πᵢⱼ I) g with
+      Tᵢⱼ = σᵢ/ρᵢ² + σⱼ/ρⱼ² (in-plane 2×2);
+    - energy: both gain −½ m′_other vᵢⱼ·Tᵢⱼ g and ½ m′_other Πᵢⱼ vᵢⱼ·g.
+
+    Πᵢⱼ = (−α c̄ μ + β μ²)/ρ̄ for vᵢⱼ·xᵢⱼ < 0 (else 0), μ = h_ij vᵢⱼ·xᵢⱼ/(|xᵢⱼ|² + ε h_ij²).
+    Only real particles (index < n) receive; ghosts and mirrors only give.
+    """
+    ne = Ve.shape[0]
+    he = 0.5 * kappa * hij
+    g = kernel_gradW(dx, he)
+    idx = np.concatenate([i, j])
+
+    def scatter(wi: Array, wj: Array) -> Array:
+        return np.bincount(idx, weights=np.concatenate([wi, wj]), minlength=ne)[:n]
+
+    Vi, Vj = Ve[i], Ve[j]
+    A = np.empty((n, 2, 2))
+    Gv = np.empty((n, 2, 2))
+    dv = ve[j] - ve[i]
+    for a in range(2):
+        for b in range(2):
+            w = dx[:, a] * g[:, b]
+            A[:, a, b] = -scatter(Vj * w, Vi * w)
+            w = dv[:, a] * g[:, b]
+            Gv[:, a, b] = scatter(Vj * w, Vi * w)
+    Gs = np.zeros((n, 3, 2))
+    if corrected:
+        ds = se[j] - se[i]
+        for a in range(3):
+            for b in range(2):
+                w = ds[:, a] * g[:, b]
+                Gs[:, a, b] = scatter(Vj * w, Vi * w)
+    # Monaghan viscosity
+    vij = -dv
+    vx = np.einsum("ki,ki->k", vij, dx)
+    r2 = np.einsum("ki,ki->k", dx, dx)
+    mu = np.where(vx < 0.0, hij * vx / (r2 + eps * hij * hij), 0.0)
+    Pi = (-alpha * 0.5 * (ce[i] + ce[j]) * mu + beta * mu * mu) / (0.5 * (rhoe[i] + rhoe[j]))
+    # symmetric stress term T g with T = σᵢ/ρᵢ² + σⱼ/ρⱼ²; s columns (rr, zz, rz)
+    ri2, rj2 = rhoe[i] ** 2, rhoe[j] ** 2
+    T = se[i] / ri2[:, None] + se[j] / rj2[:, None]
+    Tg = np.stack([T[:, 0] * g[:, 0] + T[:, 2] * g[:, 1],
+                   T[:, 2] * g[:, 0] + T[:, 1] * g[:, 1]], axis=1)
+    mi, mj = mpe[i], mpe[j]
+    Fs = np.stack([scatter(mj * Tg[:, a], -mi * Tg[:, a]) for a in range(2)], axis=1)
+    Fv = np.stack([scatter(-mj * Pi * g[:, a], mi * Pi * g[:, a]) for a in range(2)], axis=1)
+    w = -0.5 * np.einsum("ki,ki->k", vij, Tg)
+    es = scatter(mj * w, mi * w)
+    w = 0.5 * Pi * np.einsum("ki,ki->k", vij, g)
+    ev = scatter(mj * w, mi * w)
+    return _PairSums(A=A, Gv=Gv, Gs=Gs, Fs=Fs, Fv=Fv, es=es, ev=ev)
+
+
+try:  # Numba is optional: the NumPy backend gives the same numbers.
+    import numba as _nb
+
+    @_nb.njit(cache=True, fastmath=False)
+    def _pair_loop(i, j, n, dx, hij, kappa, Ve, mpe, rhoe, ve, se, ce, alpha, beta, eps,
+                   corrected, A, Gv, Gs, Fs, Fv, es, ev):  # pragma: no cover - compiled
+        norm = 10.0 / (7.0 * np.pi)
+        for k in range(i.shape[0]):
+            a = i[k]
+            b = j[k]
+            x0 = dx[k, 0]
+            x1 = dx[k, 1]
+            r2 = x0 * x0 + x1 * x1
+            r = np.sqrt(r2)
+            h = 0.5 * kappa * hij[k]
+            q = r / h
+            if q >= 2.0 or r == 0.0:
+                continue
+            if q < 1.0:
+                dw = -3.0 * q + 2.25 * q * q
+            else:
+                dw = -0.75 * (2.0 - q) * (2.0 - q)
+            f = norm / (h * h * h) * dw / r
+            g0 = f * x0
+            g1 = f * x1
+            Va = Ve[a]
+            Vb = Ve[b]
+            breal = b < n
+            # correction matrix and velocity gradient sums
+            dv0 = ve[b, 0] - ve[a, 0]
+            dv1 = ve[b, 1] - ve[a, 1]
+            A[a, 0, 0] -= Vb * x0 * g0
+            A[a, 0, 1] -= Vb * x0 * g1
+            A[a, 1, 0] -= Vb * x1 * g0
+            A[a, 1, 1] -= Vb * x1 * g1
+            Gv[a, 0, 0] += Vb * dv0 * g0
+            Gv[a, 0, 1] += Vb * dv0 * g1
+            Gv[a, 1, 0] += Vb * dv1 * g0
+            Gv[a, 1, 1] += Vb * dv1 * g1
+            if breal:
+                A[b, 0, 0] -= Va * x0 * g0
+                A[b, 0, 1] -= Va * x0 * g1
+                A[b, 1, 0] -= Va * x1 * g0
+                A[b, 1, 1] -= Va * x1 * g1
+                Gv[b, 0, 0] += Va * dv0 * g0
+                Gv[b, 0, 1] += Va * dv0 * g1
+                Gv[b, 1, 0] += Va * dv1 * g0
+                Gv[b, 1, 1] += Va * dv1 * g1
+            if corrected:
+                for c in range(3):
+                    ds = se[b, c] - se[a, c]
+                    Gs[a, c, 0] += Vb * ds * g0
+                    Gs[a, c, 1] += Vb * ds * g1
+                    if breal:
+                        Gs[b, c, 0] += Va * ds * g0
+                        Gs[b, c, 1] += Va * ds * g1
+            # viscosity
+            vx = -(dv0 * x0 + dv1 * x1)
+            Pi = 0.0
+            if vx < 0.0:
+                mu = hij[k] * vx / (r2 + eps * hij[k] * hij[k])
+                Pi = (-alpha * 0.5 * (ce[a] + ce[b]) * mu + beta * mu * mu) / (
+                    0.5 * (rhoe[a] + rhoe[b]))
+            ra2 = rhoe[a] * rhoe[a]
+            rb2 = rhoe[b] * rhoe[b]
+            T0 = se[a, 0] / ra2 + se[b, 0] / rb2
+            T1 = se[a, 1] / ra2 + se[b, 1] / rb2
+            T2 = se[a, 2] / ra2 + se[b, 2] / rb2
+            t0 = T0 * g0 + T2 * g1
+            t1 = T2 * g0 + T1 * g1
+            ma = mpe[a]
+            mb = mpe[b]
+            wE = 0.5 * (dv0 * t0 + dv1 * t1)  # −½ vᵢⱼ·Tg with vᵢⱼ = −dv
+            wV = -0.5 * Pi * (dv0 * g0 + dv1 * g1)
+            Fs[a, 0] += mb * t0
+            Fs[a, 1] += mb * t1
+            Fv[a, 0] -= mb * Pi * g0
+            Fv[a, 1] -= mb * Pi * g1
+            es[a] += mb * wE
+            ev[a] += mb * wV
+            if breal:
+                Fs[b, 0] -= ma * t0
+                Fs[b, 1] -= ma * t1
+                Fv[b, 0] += ma * Pi * g0
+                Fv[b, 1] += ma * Pi * g1
+                es[b] += ma * wE
+                ev[b] += ma * wV
+
+    HAVE_NUMBA = True
+except ImportError:  # pragma: no cover
+    HAVE_NUMBA = False
+
+
+def _pair_sums_numba(i: IntArray, j: IntArray, n: int, dx: Array, hij: Array, kappa: float,
+                     Ve: Array, mpe: Array, rhoe: Array, ve: Array, se: Array, ce: Array,
+                     alpha: float, beta: float, eps: float, corrected: bool) -> _PairSums:
+    """Same sums as :func:`_pair_sums_numpy`, one compiled sequential loop over pairs."""
+    if not HAVE_NUMBA:
+        return _pair_sums_numpy(i, j, n, dx, hij, kappa, Ve, mpe, rhoe, ve, se, ce,
+                                alpha, beta, eps, corrected)
+    out = _PairSums(A=np.zeros((n, 2, 2)), Gv=np.zeros((n, 2, 2)), Gs=np.zeros((n, 3, 2)),
+                    Fs=np.zeros((n, 2)), Fv=np.zeros((n, 2)), es=np.zeros(n), ev=np.zeros(n))
+    _pair_loop(i, j, n, np.ascontiguousarray(dx), hij, float(kappa), Ve, mpe, rhoe,
+               np.ascontiguousarray(ve), np.ascontiguousarray(se), ce, float(alpha),
+               float(beta), float(eps), bool(corrected), out.A, out.Gv, out.Gs, out.Fs, out.Fv,
+               out.es, out.ev)
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Corrected derivative (paper eq. 1)
+# --------------------------------------------------------------------------------------------
+
+
+def correction_inverse(A: Array, cond_tol: float = 1.0e-2) -> tuple[Array, npt.NDArray]:
+    """A⁻¹ of the 2×2 correction matrices, with the identity where A is ill-conditioned.
+
+    The fallback (the uncorrected sum) is taken where ‖A‖_F < 1e-8 or
+    |det A| / (½‖A‖_F²) < cond_tol (an isolated particle has A = 0, two particles a rank-1 A).
+
+    Args:
+        A: (n, 2, 2), Aᵢ^{αβ} = Σⱼ Vⱼ (xⱼ^α − xᵢ^α) ∂Wᵢⱼ/∂xᵢ^β, dimensionless (≈ I inside).
+        cond_tol: see :class:`SPHOptions`.
+
+    Returns:
+        (A⁻¹ (n, 2, 2), boolean mask of the particles that fell back).
+    """
+    det = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0]
+    fro2 = np.einsum("nij,nij->n", A, A)
+    bad = ~((fro2 > 1.0e-16) & (np.abs(det) >= cond_tol * 0.5 * fro2))
+    safe = np.where(bad, 1.0, det)
+    inv = np.empty_like(A)
+    inv[:, 0, 0] = A[:, 1, 1] / safe
+    inv[:, 1, 1] = A[:, 0, 0] / safe
+    inv[:, 0, 1] = -A[:, 0, 1] / safe
+    inv[:, 1, 0] = -A[:, 1, 0] / safe
+    inv[bad] = np.eye(2)
+    return inv, bad
+
+
+def apply_correction(G: Array, A_inv: Array) -> Array:
+    """Corrected gradient ∂f/∂x^β = Σ_α G^α A⁻¹_{αβ} (paper eq. 1), for G of shape (n, k, 2).
+
+    With Gᵢ^β = Σⱼ Vⱼ (fⱼ − fᵢ) ∂Wᵢⱼ/∂x^β and a linear f = a + b·x, G^β = b_α A^{αβ}, so
+    b = G A⁻¹ exactly: the gradient of a linear field is reproduced to round-off.
+    """
+    return np.einsum("nka,nab->nkb", G, A_inv)
+
+
+# --------------------------------------------------------------------------------------------
+# Rates
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Rates:
+    """Output of :func:`compute_rates` for the n real particles.
+
+    Attributes:
+        D: (n, 3, 3) strain rate sym(L), 1/s; axisymmetric D_θθ = v_r/r, plane strain D₂₂ = 0.
+        W: (n, 3, 3) spin skew(L), 1/s (in-plane only).
+        L: (n, 2, 2) corrected in-plane velocity gradient L_{aβ} = ∂v_a/∂x_β, 1/s.
+        drho_dt: (n,) continuity −ρ tr D, kg/(m³ s).
+        dv_dt: (n, 2) acceleration, m/s².
+        de_dt: (n,) specific internal-energy rate, W/kg, including ``de_visc_dt``.
+            Symmetric form: −½ Σⱼ m′ⱼ vᵢⱼ·(σᵢ/ρᵢ² + σⱼ/ρⱼ² − Πᵢⱼ I)·∇ᵢWᵢⱼ (+ σ_θθ v_r/(ρr)
+            in axisymmetric), which closes Σ mᵢ(dvᵢ/dt·vᵢ + deᵢ/dt) = 0 exactly in plane
+            strain. Corrected form: σ:D/ρ + de_visc_dt.
+        de_visc_dt: (n,) viscous heating ½ Σⱼ m′ⱼ Πᵢⱼ vᵢⱼ·∇ᵢWᵢⱼ ≥ 0, W/kg. When energy is
+            integrated by ``constitutive.update`` (σ:D/ρ from D), add this separately.
+        fallback: (n,) bool, particles whose A was singular (uncorrected sum used).
+        n_pairs: active pairs (|xᵢⱼ| < κh_ij). n_candidates: pairs in the Verlet list.
+        n_mirrors, n_ghosts: extended points. rebuilt: whether the list was rebuilt.
+        timings: seconds per stage: "neighbours" (update + distance filter), "extend"
+            (extended arrays), "pair_sums", "finish" (A⁻¹, D, W, momentum), "total".
+    """
+
+    D: Array
+    W: Array
+    L: Array
+    drho_dt: Array
+    dv_dt: Array
+    de_dt: Array
+    de_visc_dt: Array
+    fallback: npt.NDArray
+    n_pairs: int = 0
+    n_candidates: int = 0
+    n_mirrors: int = 0
+    n_ghosts: int = 0
+    rebuilt: bool = False
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+def _in_plane(sig: Array) -> Array:
+    """(n, 3, 3) → (n, 3) columns (σ₀₀, σ₁₁, σ₀₁)."""
+    return np.stack([sig[:, 0, 0], sig[:, 1, 1], sig[:, 0, 1]], axis=1)
+
+
+def compute_rates(particles: ParticleSet, mode: GeometryMode,
+                  options: SPHOptions | None = None, ghosts: GhostSet | None = None,
+                  search: NeighbourSearch | None = None) -> Rates:
+    """SPH rates of the real particles (ALGORITHM.md §3.2).
+
+    1. Neighbours: ``search`` (kept by the caller between steps so its Verlet list is
+       reused; a fresh one, i.e. a rebuild, if None) over real + mirrors + ghosts.
+    2. Pair sums: A, Σ Vⱼ(vⱼ − vᵢ)⊗∇W, the symmetric stress and viscosity terms.
+    3. Corrected velocity gradient L = G A⁻¹ (eq. 1), D = sym L, W = skew L, axisymmetric
+       D_θθ = v_r/max(r, f h); continuity dρ/dt = −ρ tr D.
+    4. Momentum, ``options.momentum_form``:
+       symmetric: dvᵢ/dt = Σⱼ m′ⱼ(σᵢ/ρᵢ² + σⱼ/ρⱼ² − Πᵢⱼ I)·∇ᵢWᵢⱼ;
+       corrected: dvᵢ/dt = (∇·σ)ᵢ/ρᵢ − Σⱼ m′ⱼ Πᵢⱼ ∇ᵢWᵢⱼ with ∇σ from eq. (1) on σⱼ − σᵢ;
+       axisymmetric both add a_r += (σ_rr − σ_θθ)/(ρr), a_z += σ_rz/(ρr).
+       Here σ = −(p + q)I + s, in-plane 2×2 block; σ_θθ enters only the hoop terms.
+
+    Args:
+        particles: the real particles (``c`` must hold the sound speed for the viscosity).
+        mode: "axisymmetric" or "plane_strain".
+        options: :class:`SPHOptions` (defaults if None).
+        ghosts: FE cells taking part in the sums (receive nothing), or None.
+        search: neighbour-list cache, or None.
+
+    Returns:
+        :class:`Rates`.
+    """
+    _check_mode(mode)
+    opt = SPHOptions() if options is None else options
+    if search is None:
+        search = NeighbourSearch(support=opt.support, skin=opt.skin)
+    elif search.support != opt.support:
+        raise ValueError("compute_rates: search.support differs from options.support")
+    t0 = time.perf_counter()
+    n = particles.n
+    axi = mode == "axisymmetric"
+    x, v, h, rho = particles.x, particles.v, particles.h, particles.rho
+    g = ghosts
+    ng = 0 if g is None else len(g)
+    xg = np.zeros((0, 2)) if g is None else np.asarray(g.x, dtype=np.float64)
+    hg = np.zeros(0) if g is None else np.asarray(g.h, dtype=np.float64)
+    rebuilt = search.update(x, h, mode, xg, hg, None if g is None else g.ids)
+    # extended arrays
+    t1 = time.perf_counter()
+    r_eff = np.maximum(x[:, 0], opt.r_min_factor * h) if axi else None
+    V = planar_volume(particles.m, rho, x, mode, opt.r_min_factor * h)
+    sig = particles.cauchy()
+    s3 = _in_plane(sig)
+    if g is None:
+        vg, Vg, rhog, cg, s3g = (np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0),
+                                 np.zeros((0, 3)))
+    else:
+        vg = np.asarray(g.v, dtype=np.float64)
+        rhog = np.asarray(g.rho, dtype=np.float64)
+        cg = np.asarray(g.c, dtype=np.float64)
+        Vg = planar_volume(np.asarray(g.m, dtype=np.float64), rhog, xg, mode,
+                           opt.r_min_factor * hg)
+        s3g = _in_plane(g.cauchy())
+    ext = search.extended
+    xe = ext(x, xg, "position")
+    ve = ext(v, vg, "vector")
+    he = ext(h, hg, "scalar")
+    Ve = ext(V, Vg, "scalar")
+    rhoe = ext(rho, rhog, "scalar")
+    ce = ext(particles.c, cg, "scalar")
+    se = ext(s3, s3g, "scalar")
+    nmr, nmg = search.mirror_real.shape[0], search.mirror_ghost.shape[0]
+    if nmr:
+        se[n:n + nmr, 2] *= -1.0  # σ_rz → −σ_rz on mirrors
+    if nmg:
+        se[n + nmr + ng:, 2] *= -1.0
+    mpe = rhoe * Ve  # planar mass m′ = ρV (kg/m² per radian... i.e. m/(2πr)); plane: m
+    t2 = time.perf_counter()
+    i, j, dx, hij = search.active_pairs(xe, he)
+    t3 = time.perf_counter()
+    corrected = opt.momentum_form == "corrected"
+    sums_fn = _pair_sums_numba if opt.backend == "numba" else _pair_sums_numpy
+    S = sums_fn(i, j, n, dx, hij, opt.support, Ve, mpe, rhoe, ve, se, ce, opt.alpha,
+                opt.beta, opt.eps_visc, corrected)
+    t4 = time.perf_counter()
+    # corrected velocity gradient, D, W
+    A_inv, bad = correction_inverse(S.A, opt.cond_tol)
+    L = apply_correction(S.Gv, A_inv)
+    D = np.zeros((n, 3, 3))
+    Wsp = np.zeros((n, 3, 3))
+    D[:, :2, :2] = 0.5 * (L + L.transpose(0, 2, 1))
+    Wsp[:, :2, :2] = 0.5 * (L - L.transpose(0, 2, 1))
+    if axi:
+        D[:, 2, 2] = v[:, 0] / r_eff
+    trD = D[:, 0, 0] + D[:, 1, 1] + D[:, 2, 2]
+    drho = -rho * trD
+    # momentum
+    if corrected:
+        gs = apply_correction(S.Gs, A_inv)  # (n, 3, 2): ∂(σrr, σzz, σrz)/∂(r, z)
+        div = np.stack([gs[:, 0, 0] + gs[:, 2, 1], gs[:, 2, 0] + gs[:, 1, 1]], axis=1)
+        dv = div / rho[:, None] + S.Fv
+        de = np.einsum("nij,nij->n", sig, D) / rho + S.ev
+    else:
+        dv = S.Fs + S.Fv
+        de = S.es + S.ev
+    if axi:
+        dv[:, 0] += (sig[:, 0, 0] - sig[:, 2, 2]) / (rho * r_eff)
+        dv[:, 1] += sig[:, 0, 1] / (rho * r_eff)
+        if not corrected:
+            de += sig[:, 2, 2] * v[:, 0] / (rho * r_eff)
+    t5 = time.perf_counter()
+    timings = {"neighbours": (t1 - t0) + (t3 - t2), "extend": t2 - t1, "pair_sums": t4 - t3,
+               "finish": t5 - t4, "total": t5 - t0}
+    return Rates(D=D, W=Wsp, L=L, drho_dt=drho, dv_dt=dv, de_dt=de, de_visc_dt=S.ev,
+                 fallback=bad, n_pairs=int(i.shape[0]), n_candidates=search.n_candidates,
+                 n_mirrors=nmr + nmg, n_ghosts=ng, rebuilt=rebuilt, timings=timings)

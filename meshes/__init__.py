@@ -1,0 +1,1 @@
+"""The paper's geometries as parameterised gmsh scripts (installed as fesph_fenicsx.meshes)."""

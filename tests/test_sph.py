@@ -1,0 +1,348 @@
+"""Tests of fesph_fenicsx.sph: kernel, neighbours, corrected derivative, rates, storage."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fesph_fenicsx import sph
+
+MODES = ("axisymmetric", "plane_strain")
+BACKENDS = ("numpy", "numba")
+DX = 1.0e-3  # m, particle spacing of the test blocks
+RHO0 = 7800.0  # kg/m^3
+
+
+@pytest.fixture(params=MODES)
+def mode(request) -> str:
+    return request.param
+
+
+def make_block(mode: str, nx: int = 12, ny: int = 10, jitter: float = 0.25, seed: int = 0,
+               h_factor: float = 1.4, random_state: bool = False) -> sph.ParticleSet:
+    """A jittered nx × ny block, spacing DX, starting at r = DX/2 (axisymmetric: mirrors
+    are needed), with variable h (±10 %) and density (±2 %)."""
+    rng = np.random.default_rng(seed)
+    X, Y = np.meshgrid((np.arange(nx) + 0.5) * DX, (np.arange(ny) + 0.5) * DX, indexing="ij")
+    x = np.stack([X.ravel(), Y.ravel()], axis=1)
+    x += rng.uniform(-jitter, jitter, x.shape) * DX
+    x[:, 0] = np.abs(x[:, 0])
+    k = x.shape[0]
+    rho = RHO0 * (1.0 + 0.02 * rng.uniform(-1.0, 1.0, k))
+    m = rho * DX**2 * (2.0 * np.pi * x[:, 0] if mode == "axisymmetric" else 1.0)
+    h = h_factor * DX * (1.0 + 0.1 * rng.uniform(-1.0, 1.0, k))
+    ps = sph.ParticleSet()
+    if random_state:
+        s = rng.standard_normal((k, 3, 3)) * 1.0e8
+        s = 0.5 * (s + s.transpose(0, 2, 1))
+        s -= np.trace(s, axis1=1, axis2=2)[:, None, None] / 3.0 * np.eye(3)
+        kw = dict(v=rng.standard_normal((k, 2)) * 50.0, sdev=s,
+                  p=rng.standard_normal(k) * 1.0e9, q=np.abs(rng.standard_normal(k)) * 1e7)
+    else:
+        kw = dict(v=np.zeros((k, 2)))
+    ps.append(m=m, rho=rho, rho0=RHO0, x=x, h=h, h0=h, c=4500.0, **kw)
+    return ps
+
+
+# ------------------------------------------------------------------------------ kernel
+
+
+def test_kernel_normalised_nonnegative_compact():
+    h = 2.0e-3
+    dA = (h / 50.0) ** 2
+    s = np.arange(-2.2 * h, 2.2 * h, h / 50.0) + h / 100.0  # cell centres, symmetric
+    X, Y = np.meshgrid(s, s, indexing="ij")
+    r = np.hypot(X, Y).ravel()
+    W = sph.kernel_W(r, np.full_like(r, h))
+    # Midpoint rule on a lattice 100 cells per support diameter; W is C², the quadrature
+    # error is far below 1e-3.
+    assert abs(W.sum() * dA - 1.0) < 1.0e-3
+    assert np.all(W >= 0.0)
+    assert np.all(W[r >= 2.0 * h] == 0.0)
+    assert np.all(W[r < 1.99 * h] > 0.0)
+
+
+def test_kernel_gradient_antisymmetric_and_consistent():
+    rng = np.random.default_rng(1)
+    h = np.full(200, 1.0e-3)
+    dx = rng.uniform(-2.5e-3, 2.5e-3, (200, 2))
+    g_ij = sph.kernel_gradW(dx, h)
+    g_ji = sph.kernel_gradW(-dx, h)
+    np.testing.assert_array_equal(g_ij, -g_ji)  # exact: only the sign of dx changes
+    r = np.hypot(dx[:, 0], dx[:, 1])
+    assert np.all(g_ij[r >= 2.0e-3] == 0.0)
+    # central finite difference of W along x; error O(δ²) ≈ 1e-8 relative to max |∇W|
+    d = 1.0e-8
+    fd = (sph.kernel_W(np.hypot(dx[:, 0] + d, dx[:, 1]), h)
+          - sph.kernel_W(np.hypot(dx[:, 0] - d, dx[:, 1]), h)) / (2 * d)
+    inside = r < 1.9e-3
+    scale = np.max(np.abs(g_ij))
+    np.testing.assert_allclose(g_ij[inside, 0], fd[inside], atol=1.0e-5 * scale)
+
+
+# ------------------------------------------------------------------------------ neighbours
+
+
+def _labels(search: sph.NeighbourSearch, n: int, ng: int, i, j) -> set:
+    """Extended indices → (kind, source) labels, so pair sets compare across indexings."""
+    nmr = search.mirror_real.shape[0]
+    lab = ([("r", k) for k in range(n)] + [("mr", int(k)) for k in search.mirror_real]
+           + [("g", k) for k in range(ng)] + [("mg", int(k)) for k in search.mirror_ghost])
+    assert len(lab) == n + nmr + ng + search.mirror_ghost.shape[0]
+    return {frozenset((lab[a], lab[b])) for a, b in zip(i, j)}
+
+
+def _brute_labels(mode, x, h, xg, hg, support) -> set:
+    """O(N²) reference over real + all mirrors + ghosts, pairs with a real side."""
+    n, ng = x.shape[0], xg.shape[0]
+    pts, hs, lab = [x, xg], [h, hg], [("r", k) for k in range(n)] + [("g", k) for k in
+                                                                     range(ng)]
+    if mode == "axisymmetric":
+        pts += [x * [-1.0, 1.0], xg * [-1.0, 1.0]]
+        hs += [h, hg]
+        lab += [("mr", k) for k in range(n)] + [("mg", k) for k in range(ng)]
+    P = sph.brute_force_pairs(np.concatenate(pts), np.concatenate(hs), support)
+    return {frozenset((lab[a], lab[b])) for a, b in P
+            if lab[a][0] == "r" or lab[b][0] == "r"}
+
+
+@pytest.mark.parametrize("with_ghosts", [False, True])
+def test_neighbours_match_brute_force_and_verlet_reuse(mode, with_ghosts):
+    rng = np.random.default_rng(2)
+    n, ng = 300, 60 if with_ghosts else 0
+    L = 2.0e-2  # m
+    x = rng.uniform(0.0, L, (n, 2))
+    h = rng.uniform(0.5e-3, 1.5e-3, n)  # variable h
+    xg = rng.uniform(0.0, L, (ng, 2))
+    hg = rng.uniform(0.5e-3, 1.5e-3, ng)
+    search = sph.NeighbourSearch(support=2.0, skin=0.2)
+
+    def check():
+        xe = search.extended(x, xg)
+        he = search.extended(h, hg, "scalar")
+        i, j, _, _ = search.active_pairs(xe, he)
+        assert np.all(i < j) and np.all(i < n)
+        assert len(set(zip(i.tolist(), j.tolist()))) == i.shape[0]  # unique
+        assert _labels(search, n, ng, i, j) == _brute_labels(mode, x, h, xg, hg, 2.0)
+
+    assert search.update(x, h, mode, xg, hg)
+    check()
+    # Move everything by less than what the skin covers: 2 d_max + κ h_max <= R.
+    d_ok = 0.45 * (search.radius - 2.0 * max(h.max(), hg.max(initial=0.0)))
+    step = rng.standard_normal(x.shape)
+    step *= d_ok / np.linalg.norm(step, axis=1, keepdims=True).max()
+    x = x + step
+    x[:, 0] = np.abs(x[:, 0])  # keep r >= 0 (reflection never increases a displacement)
+    assert not search.update(x, h, mode, xg, hg)  # list reused
+    check()
+    # Move one point beyond the skin: rebuilt.
+    x = x.copy()
+    x[0] += [0.0, 0.6 * search.radius]
+    assert search.update(x, h, mode, xg, hg)
+    check()
+    # Growing h past the list radius also forces a rebuild.
+    h = h * 1.3  # κ·max(h) now exceeds R = κ·max(h₀)(1 + 0.2)
+    assert search.update(x, h, mode, xg, hg)
+    check()
+    assert search.n_builds == 3
+
+
+# ------------------------------------------------------------------------------ gradient
+
+
+def _set_linear_velocity(ps, a, B):
+    ps.v = a[None, :] + ps.x @ B.T  # v_a = a_a + B_ab x_b, so L = B
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_corrected_gradient_exact_for_linear_field(mode, backend):
+    ps = make_block(mode, jitter=0.3, seed=3)
+    opt = sph.SPHOptions(backend=backend)
+    if mode == "axisymmetric":
+        # Near the axis the mirrors carry (−v_r, v_z): the sum sees the field the axis
+        # symmetry implies, which is linear only if v_r = b r and v_z = a + c z.
+        B_axis = np.array([[3.0e3, 0.0], [0.0, -1.5e3]])  # 1/s
+        _set_linear_velocity(ps, np.array([0.0, 7.0]), B_axis)
+        r = sph.compute_rates(ps, mode, opt)
+        assert r.n_mirrors > 0 and not r.fallback.any()
+        # round-off: O(30) terms of size |B|·|A| with A ≈ I; 1e-10 leaves a wide margin
+        np.testing.assert_allclose(r.L, np.broadcast_to(B_axis, r.L.shape),
+                                   atol=1.0e-10 * np.abs(B_axis).max())
+        np.testing.assert_allclose(r.D[:, 2, 2], ps.v[:, 0] / ps.x[:, 0], rtol=1.0e-12)
+    B = np.array([[2.0e3, -1.0e3], [4.0e3, 5.0e2]])  # 1/s, general linear field
+    _set_linear_velocity(ps, np.array([3.0, -2.0]), B)
+    r = sph.compute_rates(ps, mode, opt)
+    assert not r.fallback.any()
+    # every particle whose support does not reach a mirror: interior and free surface
+    far = ps.x[:, 0] > opt.support * ps.h.max() if mode == "axisymmetric" else slice(None)
+    L = r.L[far]
+    assert L.shape[0] > 20
+    np.testing.assert_allclose(L, np.broadcast_to(B, L.shape), atol=1.0e-10 * np.abs(B).max())
+    np.testing.assert_allclose(r.W[far][:, 0, 1], 0.5 * (B[0, 1] - B[1, 0]),
+                               atol=1.0e-10 * np.abs(B).max())
+    # continuity: dρ/dt = −ρ tr D
+    np.testing.assert_allclose(r.drho_dt, -ps.rho * np.trace(r.D, axis1=1, axis2=2),
+                               rtol=1.0e-14)
+    # the free surface is really included (particles on the block boundary)
+    edge = (ps.x[:, 1] < DX) | (ps.x[:, 1] > 9 * DX)
+    assert np.any(edge & (far if mode == "axisymmetric" else True))
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_corrected_divergence_exact_for_linear_stress(backend):
+    """Corrected momentum form: ∇·σ of a linear stress field is exact (v = 0: no Π)."""
+    ps = make_block("plane_strain", jitter=0.3, seed=4)
+    x, y = ps.x[:, 0], ps.x[:, 1]
+    a, b, c = 2.0e11, -1.0e11, 5.0e10  # Pa/m
+    ps.p = -(a * x + b * y)  # σ_xx = σ_yy = a x + b y (pure pressure part)
+    s = np.zeros((ps.n, 3, 3))
+    s[:, 0, 1] = s[:, 1, 0] = c * (x + y)
+    ps.sdev = s
+    r = sph.compute_rates(ps, "plane_strain",
+                          sph.SPHOptions(momentum_form="corrected", backend=backend))
+    expect = np.stack([(a + c) / ps.rho, (c + b) / ps.rho], axis=1)
+    np.testing.assert_allclose(r.dv_dt, expect, atol=1.0e-10 * np.abs(expect).max())
+
+
+# ------------------------------------------------------------------------------ conservation
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_symmetric_form_conserves_momentum_and_energy_plane_strain(backend):
+    ps = make_block("plane_strain", seed=5, random_state=True)
+    r = sph.compute_rates(ps, "plane_strain", sph.SPHOptions(backend=backend))
+    f = ps.m[:, None] * r.dv_dt
+    # Pairwise antisymmetric terms cancel up to round-off: a few ε times Σ|mᵢ aᵢ|.
+    np.testing.assert_allclose(f.sum(axis=0), 0.0, atol=1.0e-13 * np.abs(f).sum())
+    power = ps.m * (np.einsum("ni,ni->n", ps.v, r.dv_dt) + r.de_dt)
+    scale = np.abs(ps.m * np.einsum("ni,ni->n", ps.v, r.dv_dt)).sum()
+    assert abs(power.sum()) < 1.0e-12 * scale
+    assert np.all(r.de_visc_dt >= 0.0)
+    assert np.any(r.de_visc_dt > 0.0)
+
+
+def test_backends_agree(mode):
+    ps = make_block(mode, seed=6, random_state=True)
+    for form in ("symmetric", "corrected"):
+        a = sph.compute_rates(ps, mode, sph.SPHOptions(backend="numpy", momentum_form=form))
+        b = sph.compute_rates(ps, mode, sph.SPHOptions(backend="numba", momentum_form=form))
+        for name in ("D", "W", "drho_dt", "dv_dt", "de_dt", "de_visc_dt"):
+            u, w = getattr(a, name), getattr(b, name)
+            # same sums in a different order: round-off only
+            np.testing.assert_allclose(u, w, atol=1.0e-11 * np.abs(u).max(), err_msg=name)
+
+
+def test_ghosts_give_but_do_not_receive(mode):
+    """Splitting a block into real particles and ghosts leaves the real particles' rates."""
+    ps = make_block(mode, seed=7, random_state=True)
+    full = sph.compute_rates(ps, mode)
+    real = ps.x[:, 1] < 5 * DX
+    sub = sph.ParticleSet()
+    sl = np.flatnonzero(real)
+    sub.append(m=ps.m[sl], rho=ps.rho[sl], rho0=ps.rho0[sl], x=ps.x[sl], v=ps.v[sl],
+               h=ps.h[sl], h0=ps.h0[sl], sdev=ps.sdev[sl], p=ps.p[sl], q=ps.q[sl], c=ps.c[sl])
+    gi = np.flatnonzero(~real)
+    ghosts = sph.GhostSet(x=ps.x[gi], v=ps.v[gi], m=ps.m[gi], rho=ps.rho[gi], h=ps.h[gi],
+                          c=ps.c[gi], sdev=ps.sdev[gi], p=ps.p[gi], q=ps.q[gi], ids=gi)
+    part = sph.compute_rates(sub, mode, ghosts=ghosts)
+    assert part.n_ghosts == gi.size
+    for name in ("D", "dv_dt", "de_dt"):
+        u, w = getattr(full, name)[sl], getattr(part, name)
+        np.testing.assert_allclose(w, u, atol=1.0e-11 * np.abs(u).max(), err_msg=name)
+
+
+# ------------------------------------------------------------------------------ singular A
+
+
+@pytest.mark.parametrize("count", [1, 2])
+def test_singular_correction_falls_back(mode, count):
+    ps = sph.ParticleSet()
+    x = np.array([[5.0e-3, 5.0e-3], [5.8e-3, 5.3e-3]])[:count]
+    m = RHO0 * DX**2 * (2 * np.pi * x[:, 0] if mode == "axisymmetric" else 1.0)
+    ps.append(m=m, rho=RHO0, rho0=RHO0, x=x, v=[[1.0, -2.0], [-3.0, 0.5]][:count], h=DX,
+              h0=DX, p=1.0e8, c=4500.0)
+    for form in ("symmetric", "corrected"):
+        r = sph.compute_rates(ps, mode, sph.SPHOptions(momentum_form=form))
+        assert r.fallback.all()
+        for name in ("D", "W", "drho_dt", "dv_dt", "de_dt"):
+            assert np.all(np.isfinite(getattr(r, name))), name
+    # a particle on the axis region with only its own mirror (rank-1 A) also falls back
+    if mode == "axisymmetric":
+        ps.x = x * [0.0, 1.0] + [[0.3e-3, 0.0], [0.3e-3, 10e-3]][:count]
+        r = sph.compute_rates(ps, mode)
+        assert r.n_mirrors == count and r.fallback.all()
+        assert np.all(np.isfinite(r.dv_dt)) and np.all(np.isfinite(r.D))
+
+
+# ------------------------------------------------------------------------------ storage etc.
+
+
+def test_append_keeps_data_and_grows_capacity():
+    ps = sph.ParticleSet()
+    rng = np.random.default_rng(8)
+    x1 = rng.uniform(0, 1, (10, 2))
+    idx = ps.append(m=1.0, rho=RHO0, rho0=RHO0, x=x1, v=np.zeros((10, 2)), h=0.1, h0=0.1,
+                    e=np.arange(10.0), mat=1, body=2)
+    np.testing.assert_array_equal(idx, np.arange(10))
+    cap1 = ps.capacity
+    x_copy = ps.x.copy()
+    x2 = rng.uniform(0, 1, (100, 2))
+    idx2 = ps.append(m=2.0, rho=RHO0, rho0=RHO0, x=x2, v=np.ones((100, 2)), h=0.1, h0=0.1,
+                     sdev=np.ones((100, 3, 3)), source=np.arange(100))
+    assert ps.n == 110 and ps.capacity >= 110 and ps.capacity > cap1
+    np.testing.assert_array_equal(idx2, np.arange(10, 110))
+    np.testing.assert_array_equal(ps.x[:10], x_copy)
+    np.testing.assert_array_equal(ps.x[10:], x2)
+    np.testing.assert_array_equal(ps.e[:10], np.arange(10.0))
+    assert np.all(ps.mat[:10] == 1) and np.all(ps.body[:10] == 2)
+    assert np.all(ps.source[:10] == -1) and np.all(ps.source[10:] == np.arange(100))
+    assert np.all(ps.sdev[:10] == 0.0) and np.all(ps.sdev[10:] == 1.0)
+    assert len(np.unique(ps.id)) == 110
+    # geometric growth: many single appends reallocate only O(log n) times
+    caps = set()
+    for _ in range(300):
+        ps.append(m=1.0, rho=RHO0, rho0=RHO0, x=[[0.5, 0.5]], v=[[0.0, 0.0]], h=0.1, h0=0.1)
+        caps.add(ps.capacity)
+    assert len(caps) <= 4
+    # views and setters
+    ps.rho = 2.0 * RHO0
+    assert np.all(ps.rho == 2.0 * RHO0) and ps.rho.shape == (ps.n,)
+    state = ps.point_state()
+    state.e[:] = 7.0
+    assert np.all(ps.e == 7.0)
+
+
+@pytest.mark.parametrize("field,value", [("h0", 0.0), ("h", -1.0), ("m", 0.0),
+                                         ("rho", np.nan), ("rho0", -1.0)])
+def test_append_rejects_bad_values(field, value):
+    kw = dict(m=1.0, rho=RHO0, rho0=RHO0, x=[[0.1, 0.1]], v=[[0.0, 0.0]], h=0.1, h0=0.1)
+    kw[field] = value
+    with pytest.raises(ValueError, match=field):
+        sph.ParticleSet().append(**kw)
+
+
+@pytest.mark.parametrize("field,value", [("momentum_form", "bogus"), ("alpha", -1.0),
+                                         ("beta", np.nan), ("skin", -0.1), ("support", 0.0),
+                                         ("cond_tol", 1.5), ("backend", "cuda"),
+                                         ("eps_visc", 0.0), ("r_min_factor", -1.0)])
+def test_options_validation(field, value):
+    with pytest.raises(ValueError, match=field):
+        sph.SPHOptions(**{field: value})
+
+
+def test_planar_volume_smoothing_length_and_time_step(mode):
+    ps = make_block(mode, nx=3, ny=3)
+    V = ps.planar_volume(mode)
+    np.testing.assert_allclose(V, DX**2, rtol=1e-14)  # the blocks are built with V = DX²
+    nu = 3.0 if mode == "axisymmetric" else 2.0
+    h = sph.smoothing_length(np.array([1.0e-3]), np.array([RHO0]),
+                             np.array([RHO0 * 2.0**nu]), mode)
+    np.testing.assert_allclose(h, 0.5e-3, rtol=1e-14)
+    ps.rho = RHO0
+    ps.update_smoothing_length(mode)
+    np.testing.assert_array_equal(ps.h, ps.h0)
+    dt = sph.particle_time_steps(np.array([1.0e-3]), np.array([4000.0]),
+                                 np.array([[600.0, 800.0]]))
+    np.testing.assert_allclose(dt, 1.0e-3 / 5000.0, rtol=1e-14)
+    with pytest.raises(ValueError, match="geometry mode"):
+        sph.smoothing_length(h, h, h, "3d_bogus")
