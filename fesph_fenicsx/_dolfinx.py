@@ -5,15 +5,14 @@ Nothing else in the package imports a DOLFINx name whose spelling changed betwee
 
 from __future__ import annotations
 
-import numpy as np
-import numpy.typing as npt
-
 import dolfinx
 import dolfinx.fem
 import dolfinx.io
 import dolfinx.io.gmshio
 import dolfinx.la
 import dolfinx.mesh
+import numpy as np
+import numpy.typing as npt
 
 VERSION = tuple(int(p) for p in dolfinx.__version__.split(".")[:2])
 NEW_API = VERSION >= (0, 7)
@@ -25,6 +24,13 @@ def vector_p1_space(msh):
     if NEW_API:
         return dolfinx.fem.functionspace(msh, ("Lagrange", 1, (gdim,)))
     return dolfinx.fem.VectorFunctionSpace(msh, ("CG", 1))
+
+
+def dg0_space(msh):
+    """Piecewise-constant scalar space (one value per cell)."""
+    if NEW_API:
+        return dolfinx.fem.functionspace(msh, ("DG", 0))
+    return dolfinx.fem.FunctionSpace(msh, ("DG", 0))
 
 
 def dg0_vector_space(msh, n: int):

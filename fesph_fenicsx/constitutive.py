@@ -92,7 +92,8 @@ def cold_pressure(eta: Array, rho0: Array, c0: Array, s: Array, gamma0: Array
 
 def check_compression(rho: Array, par: PointParameters) -> None:
     """Raise EOSLimitError naming the first point with 1 − sη ≤ 0 or a bad density."""
-    eta = 1.0 - par.rho0 / rho
+    with np.errstate(divide="ignore", invalid="ignore"):
+        eta = 1.0 - par.rho0 / rho
     bad = ~(1.0 - par.s * eta > 0.0) | ~(rho > 0.0)
     if np.any(bad):
         i = int(np.flatnonzero(bad)[0])

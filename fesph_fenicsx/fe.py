@@ -10,11 +10,10 @@ from __future__ import annotations
 
 import math
 
+import dolfinx.fem
 import numpy as np
 import numpy.typing as npt
 import ufl
-
-import dolfinx.fem
 
 from . import _dolfinx
 from .constitutive import PointState

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from dataclasses import dataclass
 
 import numpy as np
@@ -44,7 +45,8 @@ class Material:
     def __post_init__(self) -> None:
         for field in ("rho0", "c0", "s", "G", "Y0", "failure_strain", "conversion_strain"):
             value = getattr(self, field)
-            if not (isinstance(value, (int, float)) and value > 0 and not math.isnan(value)):
+            if not (isinstance(value, numbers.Real) and not isinstance(value, bool)
+                    and value > 0 and not math.isnan(value)):
                 raise ValueError(
                     f"Material {self.name!r}: field {field!r} must be a positive number, "
                     f"got {value!r}"

@@ -7,6 +7,7 @@ calls and time in :attr:`Simulation.timers`.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections import defaultdict
@@ -16,8 +17,11 @@ import numpy as np
 from mpi4py import MPI
 
 from . import constitutive
+from .conversion import H_FACTOR, allgather_particle_data, cell_particle_data, lattice_particle_data
 from .fe import FESolid
+from .materials import PointParameters
 from .scene import Scene
+from .sph import NeighbourSearch, ParticleSet, SPHOptions, compute_rates
 
 METHODS = ("fe", "sph", "coupled")
 
@@ -40,6 +44,14 @@ class Settings:
         history_interval: simulated time between history rows, s (None: end_time/400).
         erosion: erode failed cells (§6); None means "only for method fe".
         max_steps: safety limit on the number of steps.
+        sph: options of the SPH rate evaluation (kernel, viscosity, momentum form).
+        h_factor: h₀ / (cell or lattice size), ALGORITHM.md §3.2 [choice] 1.2–1.5.
+        lattice: method "sph" only: body index -> (n_x, n_y) particle counts on a regular
+            lattice over the body (default: one particle per cell, same state as the cell).
+        sph_energy: how particles integrate their internal energy: "pairwise" (the rate of
+            the symmetric momentum form, which conserves total energy with it) or
+            "constitutive" (σ:D/ρ from the corrected D, as FE cells do, plus the viscous
+            heating). See benchmarks/MEASUREMENTS.md for the choice.
     """
 
     method: str = "fe"
@@ -51,6 +63,10 @@ class Settings:
     history_interval: float | None = None  # s
     erosion: bool | None = None
     max_steps: int = 10_000_000
+    sph: SPHOptions = dataclasses.field(default_factory=SPHOptions)
+    h_factor: float = H_FACTOR
+    lattice: dict | None = None
+    sph_energy: str = "pairwise"
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -69,6 +85,14 @@ class Settings:
             raise ValueError("Settings: field 'history_interval' must be > 0 s")
         if self.max_steps < 1:
             raise ValueError("Settings: field 'max_steps' must be >= 1")
+        if not (self.h_factor > 0 and math.isfinite(self.h_factor)):
+            raise ValueError(f"Settings: field 'h_factor' (h0 / cell size) must be > 0, "
+                             f"got {self.h_factor!r}")
+        if self.sph_energy not in ("pairwise", "constitutive"):
+            raise ValueError("Settings: field 'sph_energy' must be 'pairwise' or "
+                             f"'constitutive', got {self.sph_energy!r}")
+        if self.lattice is not None and self.method != "sph":
+            raise ValueError("Settings: field 'lattice' is only for method 'sph'")
 
     @property
     def erode(self) -> bool:
@@ -95,7 +119,7 @@ class StageTimers:
 
 
 class _Stage:
-    __slots__ = ("t", "name", "t0")
+    __slots__ = ("name", "t", "t0")
 
     def __init__(self, timers: StageTimers, name: str):
         self.t, self.name = timers, name
@@ -128,40 +152,83 @@ class Simulation:
         self.materials = materials
         with self.timers("setup"):
             self.fe = FESolid(scene, materials)
+        if settings.method == "coupled":
+            raise NotImplementedError("method 'coupled' is not implemented yet")
         self.history_measures = history_measures
         self.t = 0.0
         self.n = 0
         self.dt_prev = 0.0
         self.walls = scene.walls
-        # Energy booked outside the bodies' kinetic + internal energy, J.
+        self.mode = scene.mode
+        # Energy booked outside the bodies' kinetic + internal energy, J. FE terms are
+        # rank-local (summed on demand); particle terms are replicated on every rank.
         self.booked = defaultdict(float)  # contact, eroded_kinetic, eroded_internal
+        self.booked_particles = defaultdict(float)  # particle_contact, conversion
         self.eroded_mass = 0.0
         self.eroded_momentum = np.zeros(2)
         self._pending_error: str | None = None
-        self.f = self._internal_force()
+        # Particles are replicated on every rank (a halo exchange comes later).
+        self.particles = ParticleSet()
+        self.search = NeighbourSearch(support=settings.sph.support, skin=settings.sph.skin)
+        self.a_particles = np.zeros((0, 2))
+        self._ppar: PointParameters | None = None
+        if settings.method == "sph":
+            with self.timers("setup"):
+                self._all_cells_to_particles()
+        self._fe_on = self.comm.allreduce(int(self.fe.active.any())) > 0
+        self.f = self._internal_force() if self._fe_on else np.zeros_like(self.fe.x)
+        if self.particles.n:
+            self.a_particles = self._particle_rates().dv_dt
         self.history: list[dict] = []
         self.E0 = self.total_energy()
         self.KE0 = self.kinetic_energy()
         self._next_history = 0.0
         self.history_interval = settings.history_interval or settings.end_time / 400.0
 
+    def _all_cells_to_particles(self) -> None:
+        """Collective. Method sph: every body becomes particles at t = 0."""
+        fe, s = self.fe, self.settings
+        if s.lattice:
+            for body, counts in sorted(s.lattice.items()):
+                self.particles.append(**lattice_particle_data(fe, body, counts, s.h_factor))
+            missing = set(range(len(fe.body_tags))) - set(s.lattice)
+            cells = np.flatnonzero(np.isin(fe.body, sorted(missing)))
+        else:
+            cells = np.arange(fe.n_cells)
+        data = allgather_particle_data(self.comm, cell_particle_data(fe, cells, s.h_factor))
+        if data["m"].size:
+            self.particles.append(**data)
+        fe.active[:] = False
+        fe.update_mass()
+
+    def n_particles(self) -> int:
+        return self.particles.n
+
+    def particle_radius(self) -> np.ndarray:
+        """Half the particle spacing, h₀/(2 h_factor) (m): the particle's reach to a wall."""
+        return 0.5 * self.particles.h0 / self.settings.h_factor
+
     # -- reductions (collective) --------------------------------------------------------
     def _sum(self, value):
         return self.comm.allreduce(value, op=MPI.SUM)
 
     def kinetic_energy(self) -> float:
-        return self._sum(self.fe.kinetic_energy())
+        P = self.particles
+        return self._sum(self.fe.kinetic_energy()) + float(
+            0.5 * (P.m * (P.v**2).sum(axis=1)).sum())
 
     def internal_energy(self) -> float:
-        return self._sum(self.fe.internal_energy())
+        P = self.particles
+        return self._sum(self.fe.internal_energy()) + float((P.m * P.e).sum())
 
     def momentum(self) -> np.ndarray:
-        return self._sum(self.fe.momentum())
+        P = self.particles
+        return self._sum(self.fe.momentum()) + (P.m[:, None] * P.v).sum(axis=0)
 
     def total_energy(self) -> float:
         """Kinetic + internal + everything booked (contact, erosion), J. Collective."""
-        return self.kinetic_energy() + self.internal_energy() + self._sum(
-            sum(self.booked.values()))
+        return (self.kinetic_energy() + self.internal_energy()
+                + self._sum(sum(self.booked.values())) + sum(self.booked_particles.values()))
 
     def energy_error(self) -> float:
         """|E_total − E₀| / E₀. Collective."""
@@ -174,23 +241,29 @@ class Simulation:
             return self.fe.internal_force()
 
     def _time_step(self) -> float:
-        """Collective. CFL time step; also the health check that stops a bad run."""
+        """Collective. CFL time step over cells and particles; also the health check that
+        stops a bad run (with time, step and where)."""
         fe, s = self.fe, self.settings
         with self.timers("time_step"):
-            st = fe.state
+            dt_local = math.inf
             act = fe.active
             if act.any():
+                st = fe.state
                 l_alt, _ = fe.characteristic_lengths()
                 cb = constitutive.bulk_sound_speed(st.rho, st.p, fe.par)
                 cL = np.sqrt(cb * cb + 4.0 * fe.par.G / (3.0 * st.rho))
-                Q = s.Cl * cb + s.Cq**2 * l_alt * np.maximum(-self._trD, 0.0) \
-                    if hasattr(self, "_trD") else 0.0 * cb
-                dt_cells = l_alt / (Q + np.sqrt(Q * Q + cL * cL))
-                dt_local = float(np.min(dt_cells[act]))
-            else:
-                dt_local = math.inf
-            bad = self._pending_error is not None or not (
-                math.isfinite(dt_local) or not act.any()) or not np.isfinite(self.f).all()
+                trD = getattr(self, "_trD", np.zeros_like(cb))
+                Q = s.Cl * cb + s.Cq**2 * l_alt * np.maximum(-trD, 0.0)
+                dt_local = float(np.min((l_alt / (Q + np.sqrt(Q * Q + cL * cL)))[act]))
+            P = self.particles
+            if P.n:
+                self._check_particles()
+                cL = constitutive.longitudinal_sound_speed(P.rho, P.p, self._particle_par())
+                length = P.h / s.h_factor
+                speed = np.sqrt((P.v**2).sum(axis=1))
+                dt_local = min(dt_local, float(np.min(length / (cL + speed))))
+            bad = (self._pending_error is not None or not np.isfinite(self.f).all()
+                   or math.isnan(dt_local) or dt_local <= 0.0)
             buf = np.array([dt_local if math.isfinite(dt_local) else 1e300, -float(bad)])
             out = np.empty(2)
             self.comm.Allreduce(buf, out, op=MPI.MIN)
@@ -198,6 +271,32 @@ class Simulation:
             self._raise_collective()
         dt = s.cfl * out[0]
         return min(dt, s.end_time - self.t) if self.t + dt > s.end_time else dt
+
+    def _check_particles(self) -> None:
+        P = self.particles
+        ok = (np.isfinite(P.x).all(axis=1) & np.isfinite(P.v).all(axis=1) & (P.rho > 0)
+              & np.isfinite(P.rho) & (P.h > 0) & np.isfinite(P.h) & np.isfinite(P.e))
+        if not ok.all() and self._pending_error is None:
+            i = int(np.flatnonzero(~ok)[0])
+            self._pending_error = (f"particle {i} (id {int(P.id[i])}) at x = {P.x[i]} m has "
+                                   f"density {P.rho[i]:.6g} kg/m^3, h = {P.h[i]:.6g} m, "
+                                   f"v = {P.v[i]} m/s")
+
+    def _particle_par(self) -> PointParameters:
+        P = self.particles
+        if self._ppar is None or len(self._ppar) != P.n:
+            self._ppar = PointParameters.gather(self.materials, P.mat)
+        return self._ppar
+
+    def _particle_rates(self):
+        """SPH rates of the particles at their current state (ALGORITHM.md §3.2)."""
+        P = self.particles
+        with self.timers("sph_rates"):
+            P.c = constitutive.bulk_sound_speed(P.rho, P.p, self._particle_par())
+            rates = compute_rates(P, self.mode, self.settings.sph, None, self.search)
+        self.timers.seconds["neighbours"] += rates.timings["neighbours"]
+        self.timers.calls["neighbours"] += 1
+        return rates
 
     def _raise_collective(self) -> None:
         msg = self._pending_error
@@ -209,17 +308,18 @@ class Simulation:
         raise InstabilityError(f"run stopped at t = {self.t:.6e} s, step {self.n}: "
                                + "; ".join(msgs or ["non-finite time step"]))
 
-    def _wall_constraint(self, x, v_old, v, mass, dt) -> float:
-        """Rigid frictionless walls on node velocities (push, never pull).
+    def _wall_constraint(self, x, v_old, v, mass, dt, reach=0.0, n_owned=None) -> float:
+        """Rigid frictionless walls on point velocities (push, never pull).
 
-        A node that would cross a wall in this step gets the normal velocity that puts it on
-        the wall. Returns the work the walls take out (J, owned nodes), −Σ mΔv·(vⁿ⁻½ + vⁿ⁺½)/2:
-        zero for a node resting on the wall, ½mv² for a node stopped dead.
+        A point (node, or particle centre ``reach`` from its surface) that would cross a
+        wall in this step gets the normal velocity that puts it on the wall. Returns the work
+        the walls take out (J, of the first ``n_owned`` points), −Σ mΔv·(vⁿ⁻½ + vⁿ⁺½)/2:
+        zero for a point resting on the wall, ½mv² for a point stopped dead.
         """
         removed = 0.0
         for w in self.walls:
             n = np.asarray(w.normal)
-            gap = np.maximum((x - np.asarray(w.point)) @ n, 0.0)
+            gap = np.maximum((x - np.asarray(w.point)) @ n - reach, 0.0)
             vn = v @ n
             limit = -gap / dt
             hit = vn < limit
@@ -227,16 +327,31 @@ class Simulation:
                 idx = np.flatnonzero(hit)
                 dv = (limit[idx] - vn[idx])[:, None] * n
                 v[idx] += dv
-                own = idx < self.fe.n_owned_nodes
                 work = -(mass[idx, None] * dv * 0.5 * (v_old[idx] + v[idx])).sum(axis=1)
+                own = idx < (x.shape[0] if n_owned is None else n_owned)
                 removed += float(work[own].sum())
         return removed
 
     def step(self) -> None:
-        """Collective. Advance by one time step."""
-        fe, s = self.fe, self.settings
+        """Collective. Advance by one time step: the FE stages if any cell is active, the
+        SPH stages if there are particles."""
         dt = self._time_step()
         dt_avg = 0.5 * dt if self.n == 0 else 0.5 * (self.dt_prev + dt)
+        record = self.t >= self._next_history
+        fe_v = self._fe_step(dt, dt_avg) if self._fe_on else None
+        p_v = self._sph_step(dt, dt_avg) if self.particles.n else None
+        if record:
+            self._record(fe_v, p_v, dt)
+        self.dt_prev = dt
+        self.t += dt
+        self.n += 1
+        if self._fe_on:
+            self.f = self._internal_force()
+        if self.particles.n:
+            self.a_particles = self._particle_rates().dv_dt
+
+    def _fe_step(self, dt, dt_avg):
+        fe, s = self.fe, self.settings
         with self.timers("velocity"):
             act = fe.node_active
             v_old = fe.v
@@ -244,9 +359,8 @@ class Simulation:
             v[act] -= dt_avg * self.f[act] / fe.mass[act, None]
             v[fe.fixed] = 0.0
         with self.timers("contact"):
-            self.booked["contact"] += self._wall_constraint(fe.x, v_old, v, fe.mass, dt)
-        if self.t >= self._next_history:
-            self._record(v_old, v, dt)
+            self.booked["contact"] += self._wall_constraint(fe.x, v_old, v, fe.mass, dt,
+                                                            n_owned=fe.n_owned_nodes)
         with self.timers("strain_rate"):
             x_new = fe.x + dt * v
             x_mid = fe.x + 0.5 * dt * v
@@ -265,15 +379,50 @@ class Simulation:
                                     failed=fe.failed if s.erode else None)
             except constitutive.EOSLimitError as err:
                 c = err.index
-                self._pending_error = (f"cell {c} at {fe.centroid(x_new)[c]} m: {err}")
+                self._pending_error = f"cell {c} at {fe.centroid(x_new)[c]} m: {err}"
             if s.erode:
                 fe.failed |= fe.active & (fe.state.eps_p >= fe.par.failure_strain)
         fe.x = x_new
         fe.v = v
-        self.dt_prev = dt
-        self.t += dt
-        self.n += 1
-        self.f = self._internal_force()
+        return v_old, v
+
+    def _sph_step(self, dt, dt_avg):
+        """Central difference for the particles: v^{n+½}, x^{n+1}, then D and W from v^{n+½}
+        at x^{n+1}, continuity, the shared constitutive update and eq. (2) for h."""
+        P = self.particles
+        with self.timers("velocity"):
+            v_old = P.v.copy()
+            v = v_old + dt_avg * self.a_particles
+        with self.timers("contact"):
+            self.booked_particles["particle_contact"] += self._wall_constraint(
+                P.x, v_old, v, P.m, dt, reach=self.particle_radius())
+        x = P.x + dt * v
+        if self.mode == "axisymmetric":  # a ring cannot cross the axis: reflect it
+            behind = x[:, 0] < 0.0
+            x[behind, 0] *= -1.0
+            v[behind, 0] *= -1.0
+        P.v = v
+        P.x = x
+        rates = self._particle_rates()
+        with self.timers("constitutive"):
+            trD = np.trace(rates.D, axis1=1, axis2=2)
+            rho_new = P.rho * (1.0 - 0.5 * dt * trD) / (1.0 + 0.5 * dt * trD)
+            state = P.point_state()
+            e_old = P.e.copy()
+            par = self._particle_par()
+            try:
+                constitutive.update(state, rho_new, rates.D, rates.W, dt, par)
+                if self.settings.sph_energy == "pairwise":
+                    # The energy rate that the symmetric momentum form conserves exactly.
+                    P.e = e_old + dt * rates.de_dt
+                    P.p = constitutive.pressure(P.rho, P.e, par)
+                else:
+                    P.e = P.e + dt * rates.de_visc_dt
+            except constitutive.EOSLimitError as err:
+                i = err.index
+                self._pending_error = f"particle {i} at {P.x[i]} m: {err}"
+            P.update_smoothing_length(self.mode)
+        return v_old, v
 
     def _check_cells(self, area) -> None:
         """Erode failed cells about to invert; any other inverted cell stops the run."""
@@ -302,19 +451,25 @@ class Simulation:
         self.eroded_mass += lost["mass"]
         self.eroded_momentum += lost["momentum"]
 
-    def _record(self, v_old, v_new, dt) -> None:
-        fe = self.fe
+    def _record(self, fe_v, p_v, dt) -> None:
+        """Collective. One history row at tⁿ (kinetic energy from v^{n−½} and v^{n+½})."""
+        fe, P = self.fe, self.particles
         o = fe.owned_nodes()
+        v_old, v_new = fe_v if fe_v is not None else (fe.v, fe.v)
         ke = self._sum(float(0.25 * (fe.mass[o] * ((v_old[o] ** 2).sum(1)
                                                     + (v_new[o] ** 2).sum(1))).sum()))
+        mom = self._sum((fe.mass[o, None] * v_new[o]).sum(axis=0))
+        if p_v is not None:
+            ke += float(0.25 * (P.m * ((p_v[0] ** 2).sum(1) + (p_v[1] ** 2).sum(1))).sum())
+            mom = mom + (P.m[:, None] * p_v[1]).sum(axis=0)
         ie = self.internal_energy()
         booked = {k: self._sum(v) for k, v in self.booked.items()}
+        booked.update(self.booked_particles)
         row = {"time": self.t, "dt": dt, "step": self.n,
-               "active_cells": self._sum(int(fe.active.sum())), "particles": 0,
+               "active_cells": self._sum(int(fe.active.sum())), "particles": P.n,
                "kinetic": ke, "internal": ie, **{f"booked_{k}": b for k, b in booked.items()},
                "total": ke + ie + sum(booked.values()),
-               "momentum_x": self._sum(float((fe.mass[o] * v_new[o, 0]).sum())),
-               "momentum_y": self._sum(float((fe.mass[o] * v_new[o, 1]).sum()))}
+               "momentum_x": float(mom[0]), "momentum_y": float(mom[1])}
         if self.history_measures is not None:
             row.update(self.history_measures(self))
         self.history.append(row)

@@ -64,7 +64,7 @@ def seed(request):
 @pytest.mark.parametrize("xi_mode", XI_MODES)
 def test_conservation(seed, xi_mode):
     """Linear momentum, angular momentum about the origin, centre of mass, first moment."""
-    p, xi, n, tau = make_pairs(seed, xi_mode)
+    p, _xi, n, tau = make_pairs(seed, xi_mode)
     r = slide_line_correct(**p)
     m = np.stack([p["ms"], p["m1"], p["m2"]])[..., None]  # (3, K, 1)
     x0 = np.stack([p["xs"], p["x1"], p["x2"]])
@@ -141,7 +141,7 @@ def test_energy_removed(seed, xi_mode, master_mass):
 def test_segment_end_is_two_body_impact(xi_mode, unused):
     """At ξ = 0 (ξ = 1) the other end node takes no part: unchanged to round-off (the ξ
     recomputed from positions is ~1e-17, not exactly 0), and no 0·∞ or 0/0 anywhere."""
-    p, xi, n, _ = make_pairs(3, xi_mode, approach="approaching")
+    p, _xi, _n, _ = make_pairs(3, xi_mode, approach="approaching")
     with np.errstate(all="raise"):
         r = slide_line_correct(**p)
     vscale = np.abs(p["vs"]).sum() + np.abs(p["v1"]).sum() + np.abs(p["v2"]).sum()

@@ -1,0 +1,102 @@
+"""Benchmark: the Taylor impact per method and resolution, with a per-stage breakdown.
+
+Writes ``benchmarks/results_taylor.md`` (and ``.json``): wall time, steps, cost per
+cell-step (or particle-step), per-stage seconds; medians of ``--repeat`` runs in one process.
+
+    python3 benchmarks/bench_taylor.py                      # FE at resolutions 1, 2, 4
+    python3 benchmarks/bench_taylor.py --methods fe sph --repeat 5
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import time
+from pathlib import Path
+
+from mpi4py import MPI
+
+from fesph_fenicsx import Settings, Simulation
+from fesph_fenicsx.cases import TAYLOR_L0, taylor_scene
+from fesph_fenicsx.measures import gather_boundary_edges, taylor_measures
+
+HERE = Path(__file__).resolve().parent
+
+
+def one_run(comm, method: str, resolution: int, end_time: float | None) -> dict:
+    scene = taylor_scene(comm, resolution)
+    settings = Settings(method=method, end_time=end_time or 150e-6,
+                        rest_fraction=None if end_time else 0.01)
+    t0 = time.perf_counter()
+    sim = Simulation(scene, settings)
+    setup = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    sim.run()
+    wall = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
+    m = taylor_measures(gather_boundary_edges(sim.fe), 0.0, TAYLOR_L0)
+    n_points = comm.allreduce(int(sim.fe.n_cells)) + sim.n_particles()
+    return {"wall_s": wall, "setup_s": setup, "steps": sim.n, "t_end_s": sim.t,
+            "points": n_points, "us_per_point_step": 1e6 * wall / (n_points * sim.n),
+            "L_mm": 1e3 * m["L"], "D_mm": 1e3 * m["D"], "W_mm": 1e3 * m["W"],
+            "energy_error": sim.energy_error(),
+            "stages": dict(sim.timers.seconds)}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--methods", nargs="+", default=["fe"])
+    p.add_argument("--resolutions", nargs="+", type=int, default=[1, 2, 4])
+    p.add_argument("--repeat", type=int, default=3)
+    p.add_argument("--full-to", type=int, default=1,
+                   help="resolutions up to this run to rest; finer ones run --short-time")
+    p.add_argument("--short-time", type=float, default=10e-6, help="s")
+    p.add_argument("--out", type=Path, default=HERE / "results_taylor")
+    args = p.parse_args()
+    comm = MPI.COMM_WORLD
+    rows = []
+    for method in args.methods:
+        for res in args.resolutions:
+            end = None if res <= args.full_to else args.short_time
+            runs = [one_run(comm, method, res, end) for _ in range(args.repeat)]
+            med = {k: statistics.median(r[k] for r in runs)
+                   for k in ("wall_s", "setup_s", "us_per_point_step")}
+            stages = {s: statistics.median(r["stages"].get(s, 0.0) for r in runs)
+                      for s in runs[0]["stages"]}
+            rows.append({"method": method, "resolution": res, "runs": len(runs),
+                         "to_rest": end is None, **runs[0], **med, "stages": stages})
+            if comm.rank == 0:
+                print(f"{method} res {res}: {med['wall_s']:.2f} s, "
+                      f"{med['us_per_point_step']:.3f} us/point-step", flush=True)
+    if comm.rank != 0:
+        return
+    meta = {"machine": platform.node(), "processor": platform.processor(),
+            "python": platform.python_version(), "ranks": comm.size,
+            "date": time.strftime("%Y-%m-%d %H:%M")}
+    args.out.with_suffix(".json").write_text(json.dumps({"meta": meta, "rows": rows},
+                                                        indent=2))
+    stage_names = sorted({s for r in rows for s in r["stages"]})
+    lines = [f"# Taylor impact benchmark ({meta['date']}, {comm.size} rank(s), "
+             f"{meta['processor'] or 'cpu'}, Python {meta['python']})", "",
+             "Medians of the runs in one process. `to rest` runs stop at KE < 1 % of the "
+             "initial value; the others run to a fixed short time to measure the cost.", "",
+             "| method | res | points | to rest | steps | wall s | setup s | µs/point-step "
+             "| L mm | D mm | W mm | energy err |", "|" + "---|" * 12]
+    for r in rows:
+        lines.append(f"| {r['method']} | {r['resolution']} | {r['points']} | "
+                     f"{'yes' if r['to_rest'] else 'no'} | {r['steps']} | {r['wall_s']:.2f} | "
+                     f"{r['setup_s']:.2f} | {r['us_per_point_step']:.3f} | {r['L_mm']:.2f} | "
+                     f"{r['D_mm']:.2f} | {r['W_mm']:.2f} | {r['energy_error']:.1e} |")
+    lines += ["", "Per-stage seconds (medians):", "",
+              "| method | res | " + " | ".join(stage_names) + " |",
+              "|" + "---|" * (2 + len(stage_names))]
+    for r in rows:
+        lines.append(f"| {r['method']} | {r['resolution']} | "
+                     + " | ".join(f"{r['stages'].get(s, 0.0):.3f}" for s in stage_names) + " |")
+    args.out.with_suffix(".md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

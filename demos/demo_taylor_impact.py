@@ -1,0 +1,130 @@
+# # Taylor impact: a steel bar onto a rigid wall (Wang, Wang & Bian 2007, §4.1)
+#
+# A steel bar (D₀ = 7.6 mm, L₀ = 25.4 mm) hits a rigid, frictionless wall at 221 m/s. The
+# model is axisymmetric: x[0] = r, x[1] = z, the wall is the plane z = 0. The run goes on
+# until the bar has come to rest (kinetic energy below 1 % of its initial value) and then
+# reports Table 1's measures: the final length L, the impact-face diameter D and the
+# diameter W at 0.2 L₀ from the wall.
+#
+# Run: `python3 demos/demo_taylor_impact.py --method fe --resolution 1` (see `--help`).
+# Under MPI: `mpirun -n 2 python3 demos/demo_taylor_impact.py`.
+
+# +
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from mpi4py import MPI
+
+from fesph_fenicsx import Settings, Simulation
+from fesph_fenicsx.cases import TAYLOR_L0, taylor_scene
+from fesph_fenicsx.measures import gather_boundary_edges, taylor_measures
+from fesph_fenicsx.output import (ParaViewWriter, Progress, check_writable,
+                                  save_deformation_png, write_history_csv)
+
+# -
+# ## Parameters (SI units)
+
+# +
+method = "fe"  # "fe" (erosion), "sph" or "coupled"
+resolution = 1  # 1 = the paper's 7 x 47 quads split into 658 triangles (0.54 mm)
+diagonal = "alternate"  # how each quad is split: "alternate" or "right"
+end_time = 150e-6  # s, upper bound; the run stops earlier once the bar is at rest
+cfl = 0.5  # Courant number
+rest_fraction = 0.01  # stop when kinetic energy < 1 % of the initial value
+out = Path("out_taylor_impact")
+figure_times = (10e-6, 40e-6)  # s, the paper's figure times
+n_paraview = 25  # ParaView outputs over the run (0: none)
+# -
+
+
+def taylor_history(sim: Simulation) -> dict:
+    """Bar length and rear-face velocity for the history (collective)."""
+    fe = sim.fe
+    alive = fe.node_active
+    z = fe.x[alive, 1]
+    zmax_local = float(z.max()) if z.size else -1e300
+    zmax = sim.comm.allreduce(zmax_local, op=MPI.MAX)
+    vz = float(fe.v[alive][z.argmax(), 1]) if z.size and zmax_local == zmax else 0.0
+    have = sim.comm.allreduce(int(z.size > 0 and zmax_local == zmax))
+    return {"bar_length": zmax, "tip_velocity": sim.comm.allreduce(vz) / max(have, 1)}
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--method", default=method, choices=["fe", "sph", "coupled"])
+    p.add_argument("--resolution", type=int, default=resolution)
+    p.add_argument("--diagonal", default=diagonal, choices=["alternate", "right"])
+    p.add_argument("--end-time", type=float, default=end_time, help="s")
+    p.add_argument("--cfl", type=float, default=cfl)
+    p.add_argument("--out", type=Path, default=out)
+    p.add_argument("--no-rest-stop", action="store_true",
+                   help="run to --end-time even when the bar is at rest")
+    p.add_argument("--paraview", type=int, default=n_paraview,
+                   help="number of ParaView outputs over --end-time (0: none)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    args = p.parse_args(argv)
+    comm = MPI.COMM_WORLD
+
+    settings = Settings(method=args.method, end_time=args.end_time, cfl=args.cfl,
+                        rest_fraction=None if args.no_rest_stop else rest_fraction)
+    out_dir = check_writable(comm, args.out)  # fails now, not after the run
+
+    # ## The scene and the run
+    scene = taylor_scene(comm, args.resolution, args.diagonal)
+    sim = Simulation(scene, settings, history_measures=taylor_history)
+    writer = (ParaViewWriter(comm, out_dir, sim.fe, sim.particles or None)
+              if args.paraview else None)
+    pv_dt = args.end_time / max(args.paraview, 1)
+    pending = {"pv": 0.0, "figs": [t for t in figure_times if t < args.end_time]}
+
+    def outputs(sim: Simulation) -> None:
+        if writer is not None and sim.t >= pending["pv"]:
+            writer.particles = sim.particles if sim.particles.n else None
+            writer.write(sim.t)
+            pending["pv"] += pv_dt
+        if pending["figs"] and sim.t >= pending["figs"][0]:
+            t_fig = pending["figs"].pop(0)
+            save_deformation_png(out_dir / f"deformation_{t_fig * 1e6:.0f}us.png", sim.fe,
+                                 sim.particles if sim.particles.n else None,
+                                 f"{args.method}, t = {sim.t * 1e6:.1f} us")
+
+    progress = Progress(comm, args.end_time, enabled=False if args.quiet else None)
+    t0 = time.perf_counter()
+    with progress:
+        sim.run(callback=lambda s: (progress.update(s), outputs(s)))
+    wall = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
+    if writer is not None:
+        writer.write(sim.t)
+        writer.close()
+    save_deformation_png(out_dir / "deformation_final.png", sim.fe,
+                         sim.particles if sim.particles.n else None,
+                         f"{args.method}, final, t = {sim.t * 1e6:.1f} us")
+
+    # ## Table 1's measures, from the outline of the deformed bar
+    P = sim.particles
+    m = taylor_measures(gather_boundary_edges(sim.fe), wall_z=0.0, L0=TAYLOR_L0,
+                        points=P.x if P.n else None,
+                        point_radius=float(sim.particle_radius().mean()) if P.n else 0.0)
+    summary = {
+        "method": args.method, "resolution": args.resolution, "diagonal": args.diagonal,
+        "L_mm": 1e3 * m["L"], "D_mm": 1e3 * m["D"], "W_mm": 1e3 * m["W"],
+        "n_cells": comm.allreduce(int(sim.fe.n_cells)),
+        "n_active_cells": comm.allreduce(int(sim.fe.active.sum())),
+        "n_particles": P.n,
+        "steps": sim.n, "end_time_s": sim.t, "wall_time_s": wall,
+        "energy_error": sim.energy_error(), "ranks": comm.size,
+    }
+    write_history_csv(out_dir / "history.csv", sim.history, comm=comm)
+    if comm.rank == 0:
+        (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+        print(json.dumps(summary, indent=2))
+        print(sim.timers.table())
+    return summary
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,138 @@
+"""Cells into particles (paper §3.1, ALGORITHM.md §4) and the SPH discretisation of a scene.
+
+A converted cell hands its mass, volume (through ρ), stress, internal energy and plastic
+strain to one particle at the mean of its nodes, moving with the mass-weighted mean of its
+node velocities (the node shares it leaves behind, so linear momentum is conserved exactly).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import numpy.typing as npt
+from scipy.spatial import cKDTree
+
+from .sph import NU
+
+Array = npt.NDArray[np.float64]
+
+#: h₀ = H_FACTOR × (planar cell size) (ALGORITHM.md §3.2 [choice]: 1.2–1.5 × √(cell area)).
+H_FACTOR = 1.3
+
+
+def cell_particle_data(fe, cells: npt.ArrayLike, h_factor: float = H_FACTOR) -> dict:
+    """The particle data of local FE cells (arrays for ``ParticleSet.append``).
+
+    Position: mean of the cell's node positions. Velocity: mean of the node velocities
+    weighted by the cell's node mass shares (exactly the momentum the cell takes from its
+    nodes). h₀ = h_factor·√(A₀) at the reference density, h from eq. (2).
+    """
+    cells = np.asarray(cells, dtype=np.int64)
+    nodes = fe.cells[cells]
+    share = fe.node_share[cells]
+    mass = share.sum(axis=1)
+    v = (share[:, :, None] * fe.v[nodes]).sum(axis=1) / mass[:, None]
+    x = fe.x[nodes].mean(axis=1)
+    st = fe.state
+    h0 = h_factor * np.sqrt(fe.area0[cells])
+    nu = NU[fe.scene.mode]
+    h = h0 * (fe.par.rho0[cells] / st.rho[cells]) ** (1.0 / nu)
+    return {"m": mass, "rho": st.rho[cells].copy(), "rho0": fe.par.rho0[cells].copy(),
+            "x": x, "v": v, "h": h, "h0": h0, "mat": fe.material_index[cells],
+            "body": fe.body[cells], "sdev": st.sdev[cells].copy(), "p": st.p[cells].copy(),
+            "q": np.zeros(cells.size), "e": st.e[cells].copy(),
+            "eps_p": st.eps_p[cells].copy(), "source": cells}
+
+
+def lattice_particle_data(fe, body: int, counts: tuple[int, int], h_factor: float = H_FACTOR
+                          ) -> dict:
+    """Collective. Particles of one body on a regular lattice of counts = (n_x, n_y) points
+    over the body's bounding box, kept where they fall inside the body's cells.
+
+    Every particle gets the mass of its lattice cell (axisymmetric: the ring 2πr ΔxΔy ρ₀),
+    the body's initial velocity and material, and h₀ = h_factor·√(ΔxΔy).
+
+    Raises:
+        ValueError: if the lattice does not fit the body (a lattice point outside every
+            cell of the body's bounding box leaves the body's volume unmatched by more than
+            half a lattice cell area per boundary point, or no point falls inside).
+    """
+    nx, ny = (int(c) for c in counts)
+    if nx < 1 or ny < 1:
+        raise ValueError(f"lattice: particle counts must be >= 1, got {counts!r}")
+    comm = fe.comm
+    sel = fe.body == body
+    tri = fe.x[fe.cells[sel]]
+    parts = comm.allgather(tri)
+    tri = np.concatenate(parts) if parts else tri
+    if tri.shape[0] == 0:
+        raise ValueError(f"lattice: body {body} has no cells")
+    lo, hi = tri.reshape(-1, 2).min(axis=0), tri.reshape(-1, 2).max(axis=0)
+    dx, dy = (hi[0] - lo[0]) / nx, (hi[1] - lo[1]) / ny
+    gx = lo[0] + (np.arange(nx) + 0.5) * dx
+    gy = lo[1] + (np.arange(ny) + 0.5) * dy
+    pts = np.stack(np.meshgrid(gx, gy, indexing="ij"), axis=-1).reshape(-1, 2)
+    inside = points_in_triangles(pts, tri)
+    pts = pts[inside]
+    axi = fe.scene.mode == "axisymmetric"
+    area_body = 0.5 * np.abs((tri[:, 1, 0] - tri[:, 0, 0]) * (tri[:, 2, 1] - tri[:, 0, 1])
+                             - (tri[:, 2, 0] - tri[:, 0, 0]) * (tri[:, 1, 1] - tri[:, 0, 1]))
+    area_lat = pts.shape[0] * dx * dy
+    if pts.shape[0] == 0 or abs(area_lat / area_body.sum() - 1) > 0.25:
+        raise ValueError(
+            f"lattice: {nx} x {ny} particles do not fit body {body}: {pts.shape[0]} points "
+            f"fall inside, covering {area_lat:.4g} m^2 of the body's {area_body.sum():.4g} m^2")
+    k = pts.shape[0]
+    mat = int(np.unique(fe.material_index[sel])[0]) if sel.any() else 0
+    mat = comm.allreduce(mat if sel.any() else -1, op=_max_op())
+    rho0 = float(fe.par.rho0[sel][0]) if sel.any() else 0.0
+    rho0 = comm.allreduce(rho0, op=_max_op())
+    tag = fe.body_tags[body]
+    v0 = np.asarray(fe.scene.bodies[tag].velocity, dtype=float)
+    vol = dx * dy * (2.0 * math.pi * pts[:, 0] if axi else 1.0)
+    h0 = np.full(k, h_factor * math.sqrt(dx * dy))
+    return {"m": rho0 * vol, "rho": np.full(k, rho0), "rho0": np.full(k, rho0), "x": pts,
+            "v": np.repeat(v0[None], k, axis=0), "h": h0.copy(), "h0": h0, "mat": mat,
+            "body": body}
+
+
+def _max_op():
+    from mpi4py import MPI
+
+    return MPI.MAX
+
+
+def points_in_triangles(pts: Array, tri: Array) -> npt.NDArray[np.bool_]:
+    """Whether each point lies in (or on) any of the triangles tri (n, 3, 2)."""
+    if pts.shape[0] == 0 or tri.shape[0] == 0:
+        return np.zeros(pts.shape[0], dtype=bool)
+    cen = tri.mean(axis=1)
+    size = np.sqrt(((tri - cen[:, None]) ** 2).sum(axis=2)).max()
+    tree = cKDTree(cen)
+    inside = np.zeros(pts.shape[0], dtype=bool)
+    cand = tree.query_ball_point(pts, r=size * (1 + 1e-9))
+    for k, cs in enumerate(cand):  # candidates per point: a handful; set-up only
+        if not cs:
+            continue
+        t = tri[cs]
+        a, b, c = t[:, 0], t[:, 1], t[:, 2]
+        d = (b[:, 1] - c[:, 1]) * (a[:, 0] - c[:, 0]) + (c[:, 0] - b[:, 0]) * (a[:, 1] - c[:, 1])
+        l1 = ((b[:, 1] - c[:, 1]) * (pts[k, 0] - c[:, 0])
+              + (c[:, 0] - b[:, 0]) * (pts[k, 1] - c[:, 1])) / d
+        l2 = ((c[:, 1] - a[:, 1]) * (pts[k, 0] - c[:, 0])
+              + (a[:, 0] - c[:, 0]) * (pts[k, 1] - c[:, 1])) / d
+        tol = -1e-12
+        inside[k] = bool(np.any((l1 >= tol) & (l2 >= tol) & (1 - l1 - l2 >= tol)))
+    return inside
+
+
+def allgather_particle_data(comm, data: dict) -> dict:
+    """Collective. Concatenate the particle data of all ranks (particles are replicated)."""
+    parts = comm.allgather(data)
+    out = {}
+    for key in data:
+        vals = [np.atleast_1d(np.asarray(p[key])) if np.ndim(p[key]) else
+                np.full(np.shape(p["m"])[0], p[key]) for p in parts]
+        out[key] = np.concatenate(vals)
+    return out
