@@ -98,7 +98,8 @@ def main(argv=None) -> dict:
         sim.run(callback=lambda s: (progress.update(s), outputs(s)))
     wall = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
     if writer is not None:
-        writer.write(sim.t)
+        if not writer.times or sim.t > writer.times[-1]:
+            writer.write(sim.t)
         writer.close()
     save_deformation_png(out_dir / "deformation_final.png", sim.fe,
                          sim.particles if sim.particles.n else None,

@@ -91,6 +91,27 @@ def model_to_mesh(model, comm, rank: int, gdim: int):
     return out[0], out[1], out[2]
 
 
+def create_p1_mesh(comm, cells, x, cell: str = "triangle"):
+    """Collective. An unghosted affine mesh from (global) node coordinates x and cells.
+
+    Every rank passes its own share of cells/x (often all on rank 0, empty elsewhere).
+    """
+    import ufl
+
+    x = np.asarray(x, dtype=np.float64)
+    cells = np.asarray(cells, dtype=np.int64)
+    gdim = x.shape[1]
+    if NEW_API:
+        import basix.ufl
+
+        domain = ufl.Mesh(basix.ufl.element("Lagrange", cell, 1, shape=(gdim,)))
+        partitioner = dolfinx.mesh.create_cell_partitioner(dolfinx.mesh.GhostMode.none)
+        return dolfinx.mesh.create_mesh(comm, cells, x, domain, partitioner=partitioner)
+    domain = ufl.Mesh(ufl.VectorElement("Lagrange", getattr(ufl, cell), 1, dim=gdim))
+    return dolfinx.mesh.create_mesh(comm, cells, x, domain,
+                                    ghost_mode=dolfinx.mesh.GhostMode.none)
+
+
 def form(expr):
     return dolfinx.fem.form(expr)
 

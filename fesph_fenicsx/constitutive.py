@@ -3,14 +3,23 @@
 Arrays in, arrays out: nothing here knows whether a point is a cell centroid or a particle
 (ALGORITHM.md §2, STYLE.md "one constitutive update for every material point").
 
+Speed: a step of a paper-size mesh has only ~10³ points, where NumPy's per-call overhead
+on (n, 3, 3) temporaries costs more than the arithmetic. So :func:`update`,
+:func:`bulk_sound_speed` and :func:`artificial_viscosity` are compiled loops over the points
+(Numba, cached), each with a NumPy twin (``*_numpy``; :func:`cold_pressure` and
+:func:`radial_return` are the NumPy statement of the EOS and the return map) that states the
+same arithmetic readably; tests/test_kernels.py holds each loop to its twin at round-off.
+
 Tensors are (n, 3, 3) with index 0 = x (or r), 1 = y (or z), 2 = out of plane (θ in
 axisymmetric mode, z in plane strain).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 import numpy.typing as npt
 
@@ -111,7 +120,17 @@ def pressure(rho: Array, e: Array, par: PointParameters) -> Array:
 
 
 def bulk_sound_speed(rho: Array, p: Array, par: PointParameters) -> Array:
-    """c_b = √(∂p/∂ρ|ₑ + p/ρ² ∂p/∂e|ρ), m/s; a negative square is clipped to 0."""
+    """c_b = √(∂p/∂ρ|ₑ + p/ρ² ∂p/∂e|ρ), m/s; a negative square is clipped to 0.
+
+    Compiled (:func:`bulk_sound_speed_point` per point); :func:`bulk_sound_speed_numpy` is
+    the NumPy reference.
+    """
+    shape, args = _points(rho, p, par.rho0, par.c0, par.s, par.gamma0)
+    return _bulk_sound_speed_kernel(*args).reshape(shape)
+
+
+def bulk_sound_speed_numpy(rho: Array, p: Array, par: PointParameters) -> Array:
+    """:func:`bulk_sound_speed` in NumPy, the readable reference."""
     eta = 1.0 - par.rho0 / rho
     _, dp_deta = cold_pressure(eta, par.rho0, par.c0, par.s, par.gamma0)
     c2 = dp_deta * par.rho0 / rho**2 + p * par.gamma0 * par.rho0 / rho**2
@@ -159,9 +178,168 @@ def radial_return(sdev: Array, D: Array, W: Array, dt: float, par: PointParamete
 
 def artificial_viscosity(rho: Array, length: Array, trD: Array, cb: Array,
                          Cq: float = CQ_DEFAULT, Cl: float = CL_DEFAULT) -> Array:
-    """Bulk viscosity q = ρ l (C_q² l (tr D)² − C_l c_b tr D) for tr D < 0, else 0 (§2.3)."""
+    """Bulk viscosity q = ρ l (C_q² l (tr D)² − C_l c_b tr D) for tr D < 0, else 0 (§2.3).
+
+    Compiled; :func:`artificial_viscosity_numpy` is the NumPy reference.
+    """
+    shape, args = _points(rho, length, trD, cb)
+    return _artificial_viscosity_kernel(*args, float(Cq), float(Cl)).reshape(shape)
+
+
+def artificial_viscosity_numpy(rho: Array, length: Array, trD: Array, cb: Array,
+                               Cq: float = CQ_DEFAULT, Cl: float = CL_DEFAULT) -> Array:
+    """:func:`artificial_viscosity` in NumPy, the readable reference."""
     comp = trD < 0.0
     return np.where(comp, rho * length * (Cq * Cq * length * trD * trD - Cl * cb * trD), 0.0)
+
+
+# -- compiled loops ------------------------------------------------------------------------------
+def _f64(a) -> Array:
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
+def _points(*arrays) -> tuple[tuple[int, ...], list[Array]]:
+    """The arrays broadcast together as contiguous 1-D float64 arrays, and their shape."""
+    out = [_f64(a) for a in arrays]
+    shape = out[0].shape
+    if len(shape) != 1 or any(a.shape != shape for a in out):
+        out = [_f64(a).ravel() for a in np.broadcast_arrays(*out)]
+        shape = np.broadcast_shapes(*(np.shape(a) for a in arrays))
+    return shape, out
+
+
+@numba.njit(cache=True, error_model="numpy")
+def cold_pressure_point(eta: float, rho0: float, c0: float, s: float, gamma0: float
+                        ) -> tuple[float, float]:
+    """One point of :func:`cold_pressure` (same formula and operation order), Pa."""
+    K0 = rho0 * c0 * c0
+    if eta > 0.0:
+        den = 1.0 - s * eta
+        p_ref = K0 * eta * (1.0 - 0.5 * gamma0 * eta) / (den * den)
+        dp = (K0 * ((1.0 - gamma0 * eta) * den + 2.0 * s * eta * (1.0 - 0.5 * gamma0 * eta))
+              / (den * den * den))
+        return p_ref, dp
+    return K0 * eta, K0
+
+
+@numba.njit(cache=True, error_model="numpy")
+def bulk_sound_speed_point(rho: float, p: float, rho0: float, c0: float, s: float,
+                           gamma0: float) -> float:
+    """One point of :func:`bulk_sound_speed`, m/s (a negative square is clipped to 0)."""
+    eta = 1.0 - rho0 / rho
+    dp_deta = cold_pressure_point(eta, rho0, c0, s, gamma0)[1]
+    rho2 = rho * rho
+    c2 = dp_deta * rho0 / rho2 + p * gamma0 * rho0 / rho2
+    if c2 < 0.0:  # NaN passes through, as with np.maximum
+        c2 = 0.0
+    return math.sqrt(c2)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _bulk_sound_speed_kernel(rho, p, rho0, c0, s, gamma0):
+    out = np.empty(rho.shape[0])
+    for i in range(rho.shape[0]):
+        out[i] = bulk_sound_speed_point(rho[i], p[i], rho0[i], c0[i], s[i], gamma0[i])
+    return out
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _artificial_viscosity_kernel(rho, length, trD, cb, Cq, Cl):
+    out = np.zeros(rho.shape[0])
+    for i in range(rho.shape[0]):
+        if trD[i] < 0.0:
+            out[i] = rho[i] * length[i] * (Cq * Cq * length[i] * trD[i] * trD[i]
+                                           - Cl * cb[i] * trD[i])
+    return out
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _first_past_limit(rho, rho0, s) -> int:
+    """Index of the first point that :func:`check_compression` rejects, else −1."""
+    for i in range(rho.shape[0]):
+        if not rho[i] > 0.0:
+            return i
+        if not 1.0 - s[i] * (1.0 - rho0[i] / rho[i]) > 0.0:
+            return i
+    return -1
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _update_kernel(rho, e, p, sdev, eps_p, q_state, rho_new, D, W, dt, q, failed,
+                   rho0, c0, s, gamma0, G, Y0) -> int:
+    """The loop of :func:`update` over the points, in place; see there for the equations.
+
+    ``failed`` is a boolean array of length n, or of length 0 for "no point failed".
+
+    Returns:
+        −1, or the index of the first point past the EOS limit (then nothing is written).
+    """
+    n = rho.shape[0]
+    bad = _first_past_limit(rho_new, rho0, s)
+    if bad >= 0:
+        return bad
+    has_failed = failed.shape[0] > 0
+    Dd = np.empty((3, 3))
+    Ws = np.empty((3, 3))
+    snew = np.empty((3, 3))
+    for i in range(n):
+        # Trial deviator with the Jaumann rate: s* = s + Δt(2G D' + W·s + (W·s)ᵀ).
+        tr3 = (D[i, 0, 0] + D[i, 1, 1] + D[i, 2, 2]) / 3.0
+        for a in range(3):
+            for b in range(3):
+                Dd[a, b] = D[i, a, b]
+                Ws[a, b] = (W[i, a, 0] * sdev[i, 0, b] + W[i, a, 1] * sdev[i, 1, b]
+                            + W[i, a, 2] * sdev[i, 2, b])
+            Dd[a, a] -= tr3
+        ss = 0.0
+        for a in range(3):
+            for b in range(3):
+                t = sdev[i, a, b] + dt * (2.0 * G[i] * Dd[a, b] + Ws[a, b] + Ws[b, a])
+                snew[a, b] = t
+                ss += t * t
+        # Radial return onto the von Mises cylinder.
+        seq = math.sqrt(1.5 * ss)
+        deps = 0.0
+        if seq > Y0[i]:
+            scale = Y0[i] / seq
+            deps = (seq - Y0[i]) / (3.0 * G[i])
+            for a in range(3):
+                for b in range(3):
+                    snew[a, b] *= scale
+        fail = has_failed and failed[i]
+        if fail:
+            deps = 0.0
+            for a in range(3):
+                for b in range(3):
+                    snew[a, b] = 0.0
+        # Energy (trapezoidal deviatoric power and pressure) and pressure.
+        sD = 0.0
+        for a in range(3):
+            for b in range(3):
+                sD += (sdev[i, a, b] + snew[a, b]) * D[i, a, b]
+        rho_mid = 0.5 * (rho[i] + rho_new[i])
+        dv = 1.0 / rho_new[i] - 1.0 / rho[i]
+        w_dev = 0.5 * dt * sD / rho_mid
+        eta = 1.0 - rho0[i] / rho_new[i]
+        p_ref = cold_pressure_point(eta, rho0[i], c0[i], s[i], gamma0[i])[0]
+        B = gamma0[i] * rho0[i]
+        e_new = (e[i] - 0.5 * (p[i] + p_ref + 2.0 * q[i]) * dv + w_dev) / (1.0 + 0.5 * B * dv)
+        p_new = p_ref + B * e_new
+        if fail and p_new < 0.0:
+            p_new = 0.0
+            e_new = e[i] - 0.5 * (p[i] + 2.0 * q[i]) * dv + w_dev
+        rho[i] = rho_new[i]
+        e[i] = e_new
+        p[i] = p_new
+        for a in range(3):
+            for b in range(3):
+                sdev[i, a, b] = snew[a, b]
+        eps_p[i] += deps
+        q_state[i] = q[i]
+    return -1
+
+
+_NO_FAILED = np.zeros(0, dtype=np.bool_)
 
 
 def update(state: PointState, rho_new: Array, D: Array, W: Array, dt: float,
@@ -174,6 +352,12 @@ def update(state: PointState, rho_new: Array, D: Array, W: Array, dt: float,
     with the trapezoidal rule in the deviatoric power and in the pressure, which is exact for
     the volume change because the Mie–Grüneisen p is linear in e:
     e¹ (1 + ½Γ₀ρ₀Δv) = e⁰ − ½(p⁰ + p_ref(ρ¹) + 2q)Δv + ½Δt (s⁰ + s¹):D/ρ̄, Δv = 1/ρ¹ − 1/ρ⁰.
+    Failed points (ALGORITHM.md §6) get s = 0, no plastic strain and no tension: where p
+    would be negative it is 0, and the energy equation uses that same pressure, so no work
+    is done that forces do not do.
+
+    The loop is compiled (:func:`_update_kernel`); :func:`update_numpy` is the same update
+    in NumPy, kept as its readable reference.
 
     Args:
         state: the points' state at tⁿ, overwritten with tⁿ⁺¹.
@@ -183,7 +367,27 @@ def update(state: PointState, rho_new: Array, D: Array, W: Array, dt: float,
         par: the points' material parameters.
         q_new: artificial viscosity for this step (Pa), or None for q = 0.
         failed: boolean mask of eroded points: no deviator and no tension (ALGORITHM.md §6).
+
+    Raises:
+        EOSLimitError: a point of rho_new is past the Mie–Grüneisen limit (state unchanged).
     """
+    rho_new = _f64(rho_new)
+    n = rho_new.shape[0]
+    q = np.zeros(n) if q_new is None else _f64(q_new)
+    fl = _NO_FAILED if failed is None else np.ascontiguousarray(failed, dtype=np.bool_)
+    bad = _update_kernel(state.rho, state.e, state.p, state.sdev, state.eps_p, state.q,
+                         rho_new, _f64(D), _f64(W), float(dt), q, fl,
+                         _f64(par.rho0), _f64(par.c0), _f64(par.s), _f64(par.gamma0),
+                         _f64(par.G), _f64(par.Y0))
+    if bad >= 0:
+        check_compression(rho_new, par)  # raises the EOSLimitError for point `bad`
+        raise AssertionError("unreachable: the kernel and check_compression disagree")
+
+
+def update_numpy(state: PointState, rho_new: Array, D: Array, W: Array, dt: float,
+                 par: PointParameters, q_new: Array | None = None,
+                 failed: Array | None = None) -> None:
+    """:func:`update` in NumPy (same arguments and result to round-off): the reference."""
     check_compression(rho_new, par)
     s_new, deps = radial_return(state.sdev, D, W, dt, par)
     if failed is not None and failed.any():

@@ -18,7 +18,9 @@ from .sph import NU
 Array = npt.NDArray[np.float64]
 
 #: h₀ = H_FACTOR × (planar cell size) (ALGORITHM.md §3.2 [choice]: 1.2–1.5 × √(cell area)).
-H_FACTOR = 1.3
+#: 1.5, the top of that range: the 630-particle SPH Taylor run blows up near 29 µs with 1.3
+#: and near 40 µs with 1.4, and runs to rest with 1.5 (benchmarks/MEASUREMENTS.md).
+H_FACTOR = 1.5
 
 
 def cell_particle_data(fe, cells: npt.ArrayLike, h_factor: float = H_FACTOR) -> dict:
@@ -104,26 +106,31 @@ def _max_op():
 
 
 def points_in_triangles(pts: Array, tri: Array) -> npt.NDArray[np.bool_]:
-    """Whether each point lies in (or on) any of the triangles tri (n, 3, 2)."""
-    if pts.shape[0] == 0 or tri.shape[0] == 0:
-        return np.zeros(pts.shape[0], dtype=bool)
-    cen = tri.mean(axis=1)
-    size = np.sqrt(((tri - cen[:, None]) ** 2).sum(axis=2)).max()
-    tree = cKDTree(cen)
+    """Whether each point lies in (or on) any of the triangles tri (n, 3, 2).
+
+    Candidate (point, triangle) pairs come from a k-d tree over the centroids; the
+    barycentric test is vectorised over the pairs.
+    """
     inside = np.zeros(pts.shape[0], dtype=bool)
-    cand = tree.query_ball_point(pts, r=size * (1 + 1e-9))
-    for k, cs in enumerate(cand):  # candidates per point: a handful; set-up only
-        if not cs:
-            continue
-        t = tri[cs]
-        a, b, c = t[:, 0], t[:, 1], t[:, 2]
-        d = (b[:, 1] - c[:, 1]) * (a[:, 0] - c[:, 0]) + (c[:, 0] - b[:, 0]) * (a[:, 1] - c[:, 1])
-        l1 = ((b[:, 1] - c[:, 1]) * (pts[k, 0] - c[:, 0])
-              + (c[:, 0] - b[:, 0]) * (pts[k, 1] - c[:, 1])) / d
-        l2 = ((c[:, 1] - a[:, 1]) * (pts[k, 0] - c[:, 0])
-              + (a[:, 0] - c[:, 0]) * (pts[k, 1] - c[:, 1])) / d
-        tol = -1e-12
-        inside[k] = bool(np.any((l1 >= tol) & (l2 >= tol) & (1 - l1 - l2 >= tol)))
+    if pts.shape[0] == 0 or tri.shape[0] == 0:
+        return inside
+    cen = tri.mean(axis=1)
+    size = float(np.sqrt(((tri - cen[:, None]) ** 2).sum(axis=2)).max())
+    pairs = cKDTree(pts).sparse_distance_matrix(cKDTree(cen), size * (1 + 1e-9),
+                                                output_type="ndarray")
+    k, c = pairs["i"].astype(np.int64), pairs["j"].astype(np.int64)
+    if k.size == 0:
+        return inside
+    a, b, cc = tri[c, 0], tri[c, 1], tri[c, 2]
+    p = pts[k]
+    d = (b[:, 1] - cc[:, 1]) * (a[:, 0] - cc[:, 0]) + (cc[:, 0] - b[:, 0]) * (a[:, 1] - cc[:, 1])
+    l1 = ((b[:, 1] - cc[:, 1]) * (p[:, 0] - cc[:, 0])
+          + (cc[:, 0] - b[:, 0]) * (p[:, 1] - cc[:, 1])) / d
+    l2 = ((cc[:, 1] - a[:, 1]) * (p[:, 0] - cc[:, 0])
+          + (a[:, 0] - cc[:, 0]) * (p[:, 1] - cc[:, 1])) / d
+    tol = -1e-12
+    hit = (l1 >= tol) & (l2 >= tol) & (1.0 - l1 - l2 >= tol)
+    inside[np.unique(k[hit])] = True
     return inside
 
 
@@ -136,3 +143,39 @@ def allgather_particle_data(comm, data: dict) -> dict:
                 np.full(np.shape(p["m"])[0], p[key]) for p in parts]
         out[key] = np.concatenate(vals)
     return out
+
+
+def averaging_energy(fe, cells: npt.ArrayLike) -> Array:
+    """Kinetic energy lost when a cell's node shares move on as one particle (J per cell):
+    Σ_a ½ m_a |v_a|² − ½ m |v̄|², ≥ 0. Booked into the particle's internal energy (§4)."""
+    cells = np.asarray(cells, dtype=np.int64)
+    share = fe.node_share[cells]
+    vn = fe.v[fe.cells[cells]]
+    mass = share.sum(axis=1)
+    mom = (share[:, :, None] * vn).sum(axis=1)
+    return 0.5 * (share * (vn**2).sum(axis=2)).sum(axis=1) - 0.5 * (mom**2).sum(axis=1) / mass
+
+
+def sliding_surface_cells(fe, surface_nodes: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:
+    """Active cells on a sliding surface (paper §3.1, Fig. 1): cells with an edge (two nodes)
+    on ``surface_nodes`` — nodes in contact with a wall, shared with a converted cell, or
+    next to particles. As cells convert the surface moves inward with them."""
+    return fe.active & (surface_nodes[fe.cells].sum(axis=1) >= 2)
+
+
+def node_flags_from_cells(fe, mask: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:
+    """Collective. Nodes (owned and ghost) touched by a cell in ``mask`` on any rank."""
+    import dolfinx.fem
+
+    from . import _dolfinx
+
+    fn = getattr(fe, "_flag_fn", None)
+    if fn is None:
+        fn = fe._flag_fn = dolfinx.fem.Function(fe.V)
+    count = np.bincount(fe.cells[mask].ravel(), minlength=fe.n_nodes).astype(float)
+    arr = fn.x.array.reshape(-1, 2)
+    arr[:, 0] = count
+    arr[:, 1] = 0.0
+    _dolfinx.scatter_reverse_add(fn.x)  # counts from other ranks' cells -> owners
+    _dolfinx.scatter_forward(fn.x)  # owners' totals -> ghosts
+    return arr[:, 0] > 0.5

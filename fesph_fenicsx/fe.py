@@ -11,16 +11,125 @@ from __future__ import annotations
 import math
 
 import dolfinx.fem
+import numba
 import numpy as np
 import numpy.typing as npt
 import ufl
 
 from . import _dolfinx
-from .constitutive import PointState
+from .constitutive import PointState, bulk_sound_speed_point
 from .materials import Material, PointParameters
 from .scene import BC_KINDS, Scene
 
 Array = npt.NDArray[np.float64]
+
+_TWO_PI = 2.0 * math.pi
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _area2(x, cells, k) -> float:
+    """Twice the signed area of cell k, (x₁ − x₀)(y₂ − y₀) − (x₂ − x₀)(y₁ − y₀), m²."""
+    i, j, m = cells[k, 0], cells[k, 1], cells[k, 2]
+    return ((x[j, 0] - x[i, 0]) * (x[m, 1] - x[i, 1])
+            - (x[m, 0] - x[i, 0]) * (x[j, 1] - x[i, 1]))
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _area_kernel(x, cells, orientation):
+    out = np.empty(cells.shape[0])
+    for k in range(cells.shape[0]):
+        out[k] = 0.5 * orientation[k] * _area2(x, cells, k)
+    return out
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _volume_kernel(x, cells, axisymmetric):
+    out = np.empty(cells.shape[0])
+    for k in range(cells.shape[0]):
+        a = 0.5 * abs(_area2(x, cells, k))
+        if axisymmetric:
+            rc = (x[cells[k, 0], 0] + x[cells[k, 1], 0] + x[cells[k, 2], 0]) / 3.0
+            a = _TWO_PI * rc * a
+        out[k] = a
+    return out
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _altitude(x, cells, orientation, k) -> tuple[float, float]:
+    """Smallest altitude 2|A|/(longest edge) of cell k, m (and |A|, m²)."""
+    longest2 = 0.0
+    for a in range(3):
+        i, j = cells[k, a], cells[k, (a + 1) % 3]
+        dx = x[j, 0] - x[i, 0]
+        dy = x[j, 1] - x[i, 1]
+        longest2 = max(longest2, dx * dx + dy * dy)
+    area = abs(0.5 * orientation[k] * _area2(x, cells, k))
+    return 2.0 * area / math.sqrt(longest2), area
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _lengths_kernel(x, cells, orientation):
+    n = cells.shape[0]
+    l_alt = np.empty(n)
+    l_sq = np.empty(n)
+    for k in range(n):
+        l_alt[k], area = _altitude(x, cells, orientation, k)
+        l_sq[k] = math.sqrt(area)
+    return l_alt, l_sq
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _velocity_gradient_kernel(x, v, cells, axisymmetric):
+    n = cells.shape[0]
+    D = np.zeros((n, 3, 3))
+    W = np.zeros((n, 3, 3))
+    g = np.empty((3, 2))
+    L = np.empty((2, 2))
+    for k in range(n):
+        area2 = _area2(x, cells, k)
+        for a in range(3):
+            b = cells[k, (a + 1) % 3]
+            c = cells[k, (a + 2) % 3]
+            g[a, 0] = (x[b, 1] - x[c, 1]) / area2
+            g[a, 1] = (x[c, 0] - x[b, 0]) / area2
+        for i in range(2):
+            for j in range(2):
+                L[i, j] = (v[cells[k, 0], i] * g[0, j] + v[cells[k, 1], i] * g[1, j]
+                           + v[cells[k, 2], i] * g[2, j])
+        for i in range(2):
+            for j in range(2):
+                D[k, i, j] = 0.5 * (L[i, j] + L[j, i])
+                W[k, i, j] = 0.5 * (L[i, j] - L[j, i])
+        if axisymmetric:
+            i0, i1, i2 = cells[k, 0], cells[k, 1], cells[k, 2]
+            D[k, 2, 2] = ((v[i0, 0] + v[i1, 0] + v[i2, 0]) / 3.0
+                          / ((x[i0, 0] + x[i1, 0] + x[i2, 0]) / 3.0))
+    return D, W
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _stable_time_step_kernel(x, cells, orientation, active, rho, p, rho0, c0, s, gamma0, G,
+                             trD, Cq, Cl) -> float:
+    best = math.inf
+    for k in range(cells.shape[0]):
+        if not active[k]:
+            continue
+        l_alt = _altitude(x, cells, orientation, k)[0]
+        cb = bulk_sound_speed_point(rho[k], p[k], rho0[k], c0[k], s[k], gamma0[k])
+        cL2 = cb * cb + 4.0 * G[k] / (3.0 * rho[k])
+        comp = -trD[k]
+        if comp < 0.0:  # NaN passes through, as with np.maximum
+            comp = 0.0
+        Q = Cl * cb + Cq * Cq * l_alt * comp
+        dt = l_alt / (Q + math.sqrt(Q * Q + cL2))
+        if math.isnan(dt):
+            return dt
+        best = min(best, dt)
+    return best
+
+
+def _f64(a) -> Array:
+    return np.ascontiguousarray(a, dtype=np.float64)
 
 
 class FESolid:
@@ -115,17 +224,14 @@ class FESolid:
 
     def area(self, x: Array | None = None) -> Array:
         """Cell area in the current orientation (negative if inverted), m²."""
-        return 0.5 * self.orientation * self._signed_area2(self.x if x is None else x)
+        return _area_kernel(_f64(self.x if x is None else x), self.cells, self.orientation)
 
     def centroid(self, x: Array | None = None) -> Array:
         return (self.x if x is None else x)[self.cells].mean(axis=1)
 
     def cell_volume(self, x: Array) -> Array:
         """Cell volume: 2π r_c A in axisymmetric mode (ring), A per unit thickness otherwise."""
-        a = 0.5 * np.abs(self._signed_area2(x))
-        if self.axisymmetric:
-            return 2.0 * math.pi * x[self.cells][:, :, 0].mean(axis=1) * a
-        return a
+        return _volume_kernel(_f64(x), self.cells, self.axisymmetric)
 
     def _node_mass_shares(self, x: Array) -> Array:
         """Row-sum lumped mass per cell and node, ρ₀∫φ_a dV (kg), shape (n_cells, 3).
@@ -141,35 +247,28 @@ class FESolid:
 
     def characteristic_lengths(self, x: Array | None = None) -> tuple[Array, Array]:
         """(smallest altitude 2A/longest edge, √A) per cell, m."""
-        x = self.x if x is None else x
-        p = x[self.cells]
-        edges = np.stack([p[:, 1] - p[:, 0], p[:, 2] - p[:, 1], p[:, 0] - p[:, 2]], axis=1)
-        longest = np.sqrt((edges**2).sum(axis=2).max(axis=1))
-        a = np.abs(self.area(x))
-        return 2.0 * a / longest, np.sqrt(a)
+        return _lengths_kernel(_f64(self.x if x is None else x), self.cells, self.orientation)
 
     def velocity_gradient(self, x: Array, v: Array) -> tuple[Array, Array]:
         """Strain rate D and spin W at the centroids, (n_cells, 3, 3), 1/s.
 
-        In axisymmetric mode D_θθ = v_r(centroid)/r_centroid.
+        L = Σ_a v_a ⊗ ∇φ_a with ∇φ_a = (y_b − y_c, x_c − x_b)/(2A) (a, b, c cyclic),
+        D = sym L, W = skew L. In axisymmetric mode D_θθ = v_r(centroid)/r_centroid.
         """
-        p = x[self.cells]
-        u = v[self.cells]
-        area2 = self._signed_area2(x)
-        grad = np.empty((self.n_cells, 3, 2))
-        for a in range(3):
-            b, c = (a + 1) % 3, (a + 2) % 3
-            grad[:, a, 0] = p[:, b, 1] - p[:, c, 1]
-            grad[:, a, 1] = p[:, c, 0] - p[:, b, 0]
-        grad /= area2[:, None, None]
-        L2 = np.einsum("nai,naj->nij", u, grad)
-        D = np.zeros((self.n_cells, 3, 3))
-        W = np.zeros((self.n_cells, 3, 3))
-        D[:, :2, :2] = 0.5 * (L2 + L2.transpose(0, 2, 1))
-        W[:, :2, :2] = 0.5 * (L2 - L2.transpose(0, 2, 1))
-        if self.axisymmetric:
-            D[:, 2, 2] = u[:, :, 0].mean(axis=1) / p[:, :, 0].mean(axis=1)
-        return D, W
+        return _velocity_gradient_kernel(_f64(x), _f64(v), self.cells, self.axisymmetric)
+
+    def stable_time_step(self, trD: Array, Cq: float, Cl: float) -> float:
+        """Local CFL limit (s, before the Courant number) over the active cells (§2.3, §3.1).
+
+        min l_alt/(Q + √(Q² + c_L²)), Q = C_l c_b + C_q² l_alt max(−tr D, 0),
+        c_L² = c_b² + 4G/(3ρ), with l_alt the smallest altitude and c_b the bulk sound speed
+        of the current state. inf if no cell is active; NaN if any active cell gives NaN.
+        """
+        st, par = self.state, self.par
+        return float(_stable_time_step_kernel(
+            _f64(self.x), self.cells, self.orientation, np.ascontiguousarray(self.active),
+            _f64(st.rho), _f64(st.p), _f64(par.rho0), _f64(par.c0), _f64(par.s),
+            _f64(par.gamma0), _f64(par.G), _f64(trD), float(Cq), float(Cl)))
 
     def set_geometry(self) -> None:
         """Write the node positions into the DOLFINx mesh geometry (in place)."""

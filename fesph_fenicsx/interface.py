@@ -468,3 +468,98 @@ def boundary_segments(cells: npt.ArrayLike, active: npt.ArrayLike | None = None,
     key = lo * (int(hi.max()) + 1) + hi
     _, first, counts = np.unique(key, return_index=True, return_counts=True)
     return edges[first[counts == 1]]
+
+
+# --------------------------------------------------------------------------------------------
+# The FE–SPH interface of the coupled method on a distributed mesh
+# --------------------------------------------------------------------------------------------
+
+
+def gather_active_cells(fe) -> tuple[IntArray, Array]:
+    """Collective. Global node ids (n, 3) and positions (n, 3, 2) of all active cells."""
+    sel = fe.active
+    parts = fe.comm.allgather((fe.global_node[fe.cells[sel]], fe.x[fe.cells[sel]]))
+    gid = np.concatenate([p[0] for p in parts]).astype(np.int64)
+    xy = np.concatenate([p[1] for p in parts])
+    return gid, xy
+
+
+def global_boundary_segments(fe) -> IntArray:
+    """Collective. Oriented boundary segments (global node id pairs, outward normal on the
+    right of a → b) of the active FE region over all ranks."""
+    gid, xy = gather_active_cells(fe)
+    if gid.shape[0] == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    uniq, inv = np.unique(gid.ravel(), return_inverse=True)
+    local = inv.reshape(-1, 3)
+    xn = np.zeros((uniq.size, 2))
+    xn[local.ravel()] = xy.reshape(-1, 2)
+    seg = boundary_segments(local, None, xn)
+    return uniq[seg]
+
+
+class GatheredNodes(NamedTuple):
+    """The current state of a set of FE nodes gathered from their owners (global order)."""
+
+    gid: IntArray  # (k,) sorted global node ids
+    x: Array
+    v: Array
+    m: Array
+
+
+def gather_nodes(fe, gids: IntArray) -> GatheredNodes:
+    """Collective. Position, velocity and mass of the FE nodes ``gids`` (sorted, unique)."""
+    o = fe.n_owned_nodes
+    mine = np.flatnonzero(np.isin(fe.global_node[:o], gids))
+    parts = fe.comm.allgather((fe.global_node[mine], fe.x[mine], fe.v[mine], fe.mass[mine]))
+    g = np.concatenate([p[0] for p in parts]).astype(np.int64)
+    order = np.argsort(g)
+    cat = [np.concatenate([p[k] for p in parts])[order] for k in (1, 2, 3)]
+    return GatheredNodes(g[order], np.ascontiguousarray(cat[0]), np.ascontiguousarray(cat[1]),
+                         np.ascontiguousarray(cat[2]))
+
+
+def scatter_nodes(fe, nodes: GatheredNodes, x: Array, v: Array) -> None:
+    """Write gathered node positions and velocities back into the rank's local nodes
+    (owned and ghost copies alike, so every rank holds the same values)."""
+    pos = np.searchsorted(nodes.gid, fe.global_node)
+    pos = np.minimum(pos, max(nodes.gid.size - 1, 0))
+    hit = nodes.gid.size > 0
+    if not hit:
+        return
+    here = nodes.gid[pos] == fe.global_node
+    fe.x[here] = x[pos[here]]
+    fe.v[here] = v[pos[here]]
+
+
+def fe_ghosts(fe, particles, h_factor: float, support: float, nu: float, bulk_sound_speed):
+    """Collective. Active FE cells whose centroid lies in the support of a real particle,
+    as ghost ("virtual") particles (paper §3.3, ALGORITHM.md §5.1): the cell's mass, density
+    and stress, the mean of its nodes' positions and velocities, h from eq. (2) with
+    h₀ = h_factor √A₀. They take part in the particles' sums and are moved by FE.
+    Replicated on every rank (like the particles). Returns (GhostSet or None, count)."""
+    from scipy.spatial import cKDTree
+
+    from .sph import GhostSet
+
+    P = particles
+    act = np.flatnonzero(fe.active)
+    data = None
+    if P.n and act.size:
+        xc = fe.x[fe.cells[act]].mean(axis=1)
+        h_c = h_factor * np.sqrt(fe.area0[act]) * (
+            fe.par.rho0[act] / fe.state.rho[act]) ** (1.0 / nu)
+        reach = support * 0.5 * (float(P.h.max()) + h_c.max())
+        d, _ = cKDTree(P.x).query(xc, distance_upper_bound=reach)
+        near = np.isfinite(d)
+        c = act[near]
+        st = fe.state
+        data = (xc[near], fe.v[fe.cells[c]].mean(axis=1), fe.cell_mass[c], st.rho[c],
+                h_c[near], bulk_sound_speed(st.rho[c], st.p[c], fe.par.take(c)),
+                st.sdev[c], st.p[c], st.q[c], fe.comm.rank * (1 << 40) + c)
+    parts = [p for p in fe.comm.allgather(data) if p is not None]
+    if not parts or sum(p[0].shape[0] for p in parts) == 0:
+        return None
+    cat = [np.concatenate([p[k] for p in parts]) for k in range(10)]
+    return GhostSet(x=cat[0], v=cat[1], m=cat[2], rho=cat[3], h=cat[4], c=cat[5],
+                    sdev=cat[6], p=cat[7], q=cat[8], ids=cat[9].astype(np.int64))

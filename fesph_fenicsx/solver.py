@@ -17,11 +17,30 @@ import numpy as np
 from mpi4py import MPI
 
 from . import constitutive
-from .conversion import H_FACTOR, allgather_particle_data, cell_particle_data, lattice_particle_data
+from .conversion import (
+    H_FACTOR,
+    allgather_particle_data,
+    averaging_energy,
+    cell_particle_data,
+    lattice_particle_data,
+    node_flags_from_cells,
+    points_in_triangles,
+    sliding_surface_cells,
+)
 from .fe import FESolid
+from .interface import (
+    fe_ghosts,
+    find_contacts,
+    gather_active_cells,
+    gather_nodes,
+    global_boundary_segments,
+    scatter_nodes,
+    segment_geometry,
+    slide_line_apply,
+)
 from .materials import PointParameters
 from .scene import Scene
-from .sph import NeighbourSearch, ParticleSet, SPHOptions, compute_rates
+from .sph import NU, NeighbourSearch, ParticleSet, SPHOptions, compute_rates
 
 METHODS = ("fe", "sph", "coupled")
 
@@ -48,6 +67,13 @@ class Settings:
         h_factor: h₀ / (cell or lattice size), ALGORITHM.md §3.2 [choice] 1.2–1.5.
         lattice: method "sph" only: body index -> (n_x, n_y) particle counts on a regular
             lattice over the body (default: one particle per cell, same state as the cell).
+        convert_anywhere: method "coupled": convert past the conversion strain anywhere, not
+            only on a sliding surface (for comparison).
+        ghost_momentum: method "coupled": let ghost cells act in the particles' momentum sums
+            too (they receive no reaction, so this does not conserve momentum).
+        slide_positions: method "coupled": let the slide line also move particle and nodes
+            back onto the contact (eq. 3's positional step); off, it corrects velocities only
+            (a particle that appears overlapping its neighbours' cells is not kicked out).
         sph_energy: how particles integrate their internal energy: "pairwise" (the rate of
             the symmetric momentum form, which conserves total energy with it) or
             "constitutive" (σ:D/ρ from the corrected D, as FE cells do, plus the viscous
@@ -67,6 +93,9 @@ class Settings:
     h_factor: float = H_FACTOR
     lattice: dict | None = None
     sph_energy: str = "pairwise"
+    convert_anywhere: bool = False
+    ghost_momentum: bool = False
+    slide_positions: bool = False
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -152,8 +181,14 @@ class Simulation:
         self.materials = materials
         with self.timers("setup"):
             self.fe = FESolid(scene, materials)
-        if settings.method == "coupled":
-            raise NotImplementedError("method 'coupled' is not implemented yet")
+        self._coupled = settings.method == "coupled"
+        if self._coupled and not any(math.isfinite(m.conversion_strain) for m in materials):
+            raise ValueError("Settings: method 'coupled' needs a body that can convert; every "
+                             "material has conversion_strain = inf")
+        self._converted = np.zeros(self.fe.n_cells, dtype=bool)
+        self._segments = None
+        self.conversions = 0
+        self.slide_line_pairs = 0
         self.history_measures = history_measures
         self.t = 0.0
         self.n = 0
@@ -170,6 +205,7 @@ class Simulation:
         # Particles are replicated on every rank (a halo exchange comes later).
         self.particles = ParticleSet()
         self.search = NeighbourSearch(support=settings.sph.support, skin=settings.sph.skin)
+        self.search_plain = NeighbourSearch(support=settings.sph.support, skin=settings.sph.skin)
         self.a_particles = np.zeros((0, 2))
         self._ppar: PointParameters | None = None
         if settings.method == "sph":
@@ -178,7 +214,7 @@ class Simulation:
         self._fe_on = self.comm.allreduce(int(self.fe.active.any())) > 0
         self.f = self._internal_force() if self._fe_on else np.zeros_like(self.fe.x)
         if self.particles.n:
-            self.a_particles = self._particle_rates().dv_dt
+            self.a_particles = self._particle_rates(for_momentum=True).dv_dt
         self.history: list[dict] = []
         self.E0 = self.total_energy()
         self.KE0 = self.kinetic_energy()
@@ -248,13 +284,9 @@ class Simulation:
             dt_local = math.inf
             act = fe.active
             if act.any():
-                st = fe.state
-                l_alt, _ = fe.characteristic_lengths()
-                cb = constitutive.bulk_sound_speed(st.rho, st.p, fe.par)
-                cL = np.sqrt(cb * cb + 4.0 * fe.par.G / (3.0 * st.rho))
-                trD = getattr(self, "_trD", np.zeros_like(cb))
-                Q = s.Cl * cb + s.Cq**2 * l_alt * np.maximum(-trD, 0.0)
-                dt_local = float(np.min((l_alt / (Q + np.sqrt(Q * Q + cL * cL)))[act]))
+                trD = getattr(self, "_trD", None)
+                dt_local = fe.stable_time_step(np.zeros(fe.n_cells) if trD is None else trD,
+                                               s.Cq, s.Cl)
             P = self.particles
             if P.n:
                 self._check_particles()
@@ -288,12 +320,27 @@ class Simulation:
             self._ppar = PointParameters.gather(self.materials, P.mat)
         return self._ppar
 
-    def _particle_rates(self):
-        """SPH rates of the particles at their current state (ALGORITHM.md §3.2)."""
+    def _particle_rates(self, for_momentum: bool = False):
+        """SPH rates of the particles at their current state (ALGORITHM.md §3.2).
+
+        In the coupled method FE cells near the particles join the sums as ghosts (§5.1) for
+        the velocity gradient; for the momentum they join only if
+        ``settings.ghost_momentum`` (ghosts receive no reaction, so that force would not
+        conserve momentum; the FE–particle contact force comes from the slide lines)."""
         P = self.particles
         with self.timers("sph_rates"):
             P.c = constitutive.bulk_sound_speed(P.rho, P.p, self._particle_par())
-            rates = compute_rates(P, self.mode, self.settings.sph, None, self.search)
+            ghosts = None
+            use_ghosts = self._coupled and self._fe_on and (
+                not for_momentum or self.settings.ghost_momentum)
+            if use_ghosts:
+                with self.timers("ghosts"):
+                    ghosts = fe_ghosts(self.fe, P, self.settings.h_factor,
+                                       self.settings.sph.support, NU[self.mode],
+                                       constitutive.bulk_sound_speed)
+            search = self.search if ghosts is not None or not self._coupled else \
+                self.search_plain
+            rates = compute_rates(P, self.mode, self.settings.sph, ghosts, search)
         self.timers.seconds["neighbours"] += rates.timings["neighbours"]
         self.timers.calls["neighbours"] += 1
         return rates
@@ -333,25 +380,39 @@ class Simulation:
         return removed
 
     def step(self) -> None:
-        """Collective. Advance by one time step: the FE stages if any cell is active, the
-        SPH stages if there are particles."""
+        """Collective. Advance by one time step.
+
+        Stages (each only when the scene has what it needs): FE predictor (velocities, walls,
+        positions); SPH predictor; slide lines between particles and FE surfaces (coupled);
+        FE strain rate and constitutive update; SPH rates and constitutive update;
+        cell-to-particle conversion (coupled); internal forces and particle accelerations.
+        """
         dt = self._time_step()
         dt_avg = 0.5 * dt if self.n == 0 else 0.5 * (self.dt_prev + dt)
         record = self.t >= self._next_history
-        fe_v = self._fe_step(dt, dt_avg) if self._fe_on else None
-        p_v = self._sph_step(dt, dt_avg) if self.particles.n else None
+        fe_v = self._fe_predict(dt, dt_avg) if self._fe_on else None
+        p_v = self._sph_predict(dt, dt_avg) if self.particles.n else None
+        if self._coupled and self.particles.n and self._fe_on:
+            self._slide_lines()
         if record:
             self._record(fe_v, p_v, dt)
+        if self._fe_on:
+            self._fe_update(dt)
+        if self.particles.n:
+            self._sph_update(dt)
+        if self._coupled and self._fe_on:
+            self._convert()
         self.dt_prev = dt
         self.t += dt
         self.n += 1
         if self._fe_on:
             self.f = self._internal_force()
         if self.particles.n:
-            self.a_particles = self._particle_rates().dv_dt
+            self.a_particles = self._particle_rates(for_momentum=True).dv_dt
 
-    def _fe_step(self, dt, dt_avg):
-        fe, s = self.fe, self.settings
+    def _fe_predict(self, dt, dt_avg):
+        """v^{n+½} = v^{n−½} + Δt̄ M⁻¹(−f_int), constraints, walls, x^{n+1} (kept aside)."""
+        fe = self.fe
         with self.timers("velocity"):
             act = fe.node_active
             v_old = fe.v
@@ -361,12 +422,20 @@ class Simulation:
         with self.timers("contact"):
             self.booked["contact"] += self._wall_constraint(fe.x, v_old, v, fe.mass, dt,
                                                             n_owned=fe.n_owned_nodes)
+        self._x_old = fe.x
+        fe.v = v
+        fe.x = fe.x + dt * v
+        return v_old, v
+
+    def _fe_update(self, dt) -> None:
+        """Strain rate at the mid-step geometry, density, viscosity, constitutive update."""
+        fe, s = self.fe, self.settings
+        x_new, v = fe.x, fe.v
         with self.timers("strain_rate"):
-            x_new = fe.x + dt * v
-            x_mid = fe.x + 0.5 * dt * v
+            x_mid = 0.5 * (self._x_old + x_new)
             D, W = fe.velocity_gradient(x_mid, v)
             area = fe.area(x_new)
-            self._trD = np.trace(D, axis1=1, axis2=2)
+            self._trD = D[:, 0, 0] + D[:, 1, 1] + D[:, 2, 2]
         self._check_cells(area)
         with self.timers("constitutive"):
             rho_new = np.where(fe.active, fe.cell_mass / np.maximum(fe.cell_volume(x_new),
@@ -382,13 +451,9 @@ class Simulation:
                 self._pending_error = f"cell {c} at {fe.centroid(x_new)[c]} m: {err}"
             if s.erode:
                 fe.failed |= fe.active & (fe.state.eps_p >= fe.par.failure_strain)
-        fe.x = x_new
-        fe.v = v
-        return v_old, v
 
-    def _sph_step(self, dt, dt_avg):
-        """Central difference for the particles: v^{n+½}, x^{n+1}, then D and W from v^{n+½}
-        at x^{n+1}, continuity, the shared constitutive update and eq. (2) for h."""
+    def _sph_predict(self, dt, dt_avg):
+        """Particles: v^{n+½}, the walls, x^{n+1} (rings reflected at the axis)."""
         P = self.particles
         with self.timers("velocity"):
             v_old = P.v.copy()
@@ -403,6 +468,12 @@ class Simulation:
             v[behind, 0] *= -1.0
         P.v = v
         P.x = x
+        return v_old, v
+
+    def _sph_update(self, dt) -> None:
+        """D and W from v^{n+½} at x^{n+1} (eq. 1), continuity, the shared constitutive
+        update and eq. (2) for h."""
+        P = self.particles
         rates = self._particle_rates()
         with self.timers("constitutive"):
             trD = np.trace(rates.D, axis1=1, axis2=2)
@@ -422,7 +493,122 @@ class Simulation:
                 i = err.index
                 self._pending_error = f"particle {i} at {P.x[i]} m: {err}"
             P.update_smoothing_length(self.mode)
-        return v_old, v
+
+    # -- coupled method ---------------------------------------------------------------------
+    def _surface_nodes(self) -> np.ndarray:
+        """Collective. FE nodes on a sliding surface: in contact with a wall, shared with a
+        converted cell, or within one particle spacing of a particle."""
+        fe, P = self.fe, self.particles
+        surf = np.zeros(fe.n_nodes, dtype=bool)
+        for w in self.walls:
+            gap = (fe.x - np.asarray(w.point)) @ np.asarray(w.normal)
+            surf |= gap <= 1e-6 * float(np.sqrt(fe.area0.min(initial=1.0)))
+        surf |= node_flags_from_cells(fe, ~fe.active & self._converted)
+        if P.n:
+            from scipy.spatial import cKDTree
+
+            d, _ = cKDTree(P.x).query(fe.x, distance_upper_bound=float(
+                2.0 * self.particle_radius().max()))
+            surf |= np.isfinite(d)
+        return surf
+
+    def _particle_on_wall(self) -> np.ndarray:
+        P = self.particles
+        on = np.zeros(P.n, dtype=bool)
+        reach = self.particle_radius()
+        for w in self.walls:
+            gap = (P.x - np.asarray(w.point)) @ np.asarray(w.normal) - reach
+            on |= gap <= 1e-9 * reach
+        return on
+
+    def _convert(self) -> None:
+        """Collective. Cells past the conversion strain on a sliding surface become particles
+        (paper §3.1): mass, volume, stress, e, ε̄ᵖ of the cell; node-mean position; the
+        momentum of its node shares. The averaging loss goes into the particle's e."""
+        fe, s = self.fe, self.settings
+        with self.timers("conversion"):
+            cand = fe.active & (fe.state.eps_p >= fe.par.conversion_strain)
+            if self.comm.allreduce(int(cand.any())) == 0:
+                return
+            if not s.convert_anywhere:
+                cand &= sliding_surface_cells(fe, self._surface_nodes())
+            cells = np.flatnonzero(cand)
+            if self.comm.allreduce(cells.size) == 0:
+                return
+            data = cell_particle_data(fe, cells, s.h_factor)
+            data["e"] = data["e"] + averaging_energy(fe, cells) / data["m"]
+            fe.deactivate(cells)
+            self._converted[cells] = True
+            data = allgather_particle_data(self.comm, data)
+            self.particles.append(**data)
+            self.a_particles = np.zeros((self.particles.n, 2))
+            fe.update_mass()
+            if (fe.mass < 0).any():
+                node = int(np.flatnonzero(fe.mass < 0)[0])
+                self._pending_error = (f"conversion left node {int(fe.global_node[node])} "
+                                       f"with negative mass {fe.mass[node]:.3g} kg")
+            self._fe_on = self.comm.allreduce(int(fe.active.any())) > 0
+            self._segments = None  # the FE surface moved inward
+            self.conversions += 1
+
+    def _slide_lines(self) -> None:
+        """Collective. Particles that penetrated an FE surface are put back on it with the
+        momentum-conserving correction of eq. (3) (nodes and particles replicated).
+
+        A particle is a disc of radius ``particle_radius()``: it is in contact with a segment
+        when its centre is within that radius outside the segment (found by the search over
+        segments pushed out by the radius), or when its centre is inside an active cell
+        (a particle beside a sloped edge can project onto a neighbouring segment without
+        being in the FE region). The correction puts the disc just touching the segment.
+        """
+        fe, P = self.fe, self.particles
+        with self.timers("slide_lines"):
+            if self._segments is None:
+                self._segments = global_boundary_segments(fe)
+            seg_gid = self._segments
+            if seg_gid.shape[0] == 0:
+                return
+            nodes = gather_nodes(fe, np.unique(seg_gid))
+            seg = np.searchsorted(nodes.gid, seg_gid)
+            reach = self.particle_radius()
+            R = float(reach.max())
+            # Segments pushed out by the largest radius, each with its own two nodes.
+            _, _, nrm = segment_geometry(seg, nodes.x)
+            shifted = np.concatenate([nodes.x[seg[:, 0]] + R * nrm,
+                                      nodes.x[seg[:, 1]] + R * nrm])
+            s2 = np.stack([np.arange(seg.shape[0]), seg.shape[0] + np.arange(seg.shape[0])],
+                          axis=1)
+            hits = find_contacts(P.x, s2, shifted, max_depth=2.0 * R)
+            if hits.slave.size == 0:
+                return
+            d_true = hits.depth - R  # > 0: centre inside the true segment line
+            _, tri = gather_active_cells(fe)
+            inside = points_in_triangles(P.x[hits.slave], tri)
+            keep = (d_true <= 0.0) | inside
+            if not keep.any():
+                return
+            sl, sg = hits.slave[keep], hits.segment[keep]
+            # Each pair gets its own slave: the particle's centre moved in by its radius.
+            off = reach[sl, None] * nrm[sg]
+            xs = P.x[sl] - off
+            vs = P.v[sl].copy()
+            ms = np.where(self._particle_on_wall()[sl], np.inf, P.m[sl])
+            xm, vm = nodes.x.copy(), nodes.v.copy()
+            energy, _ = slide_line_apply(xs, vs, ms, xm, vm, nodes.m, np.arange(sl.size),
+                                         seg, sg)
+            v = P.v.copy()
+            v[sl] = vs
+            P.v = v
+            if self.settings.slide_positions:
+                x = P.x.copy()
+                x[sl] = xs + off
+                P.x = x
+            else:
+                xm = nodes.x
+            scatter_nodes(fe, nodes, xm, vm)
+            fe.v[fe.fixed] = 0.0
+            self.booked_particles["slide_line"] += float(energy.sum())
+            self.slide_line_pairs += int(sl.size)
 
     def _check_cells(self, area) -> None:
         """Erode failed cells about to invert; any other inverted cell stops the run."""
