@@ -5,6 +5,7 @@ cell-step (or particle-step), per-stage seconds; medians of ``--repeat`` runs in
 
     python3 benchmarks/bench_taylor.py                      # FE at resolutions 1, 2, 4
     python3 benchmarks/bench_taylor.py --methods fe sph --repeat 5
+    (method sph uses the paper's lattice, 10 x 63 particles per resolution step)
 """
 
 from __future__ import annotations
@@ -27,16 +28,20 @@ HERE = Path(__file__).resolve().parent
 
 def one_run(comm, method: str, resolution: int, end_time: float | None) -> dict:
     scene = taylor_scene(comm, resolution)
+    lattice = {0: (10 * resolution, 63 * resolution)} if method == "sph" else None
     settings = Settings(method=method, end_time=end_time or 150e-6,
-                        rest_fraction=None if end_time else 0.01)
+                        rest_fraction=None if end_time else 0.01, lattice=lattice)
     t0 = time.perf_counter()
     sim = Simulation(scene, settings)
     setup = time.perf_counter() - t0
     t0 = time.perf_counter()
     sim.run()
     wall = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
-    m = taylor_measures(gather_boundary_edges(sim.fe), 0.0, TAYLOR_L0)
-    n_points = comm.allreduce(int(sim.fe.n_cells)) + sim.n_particles()
+    P = sim.particles
+    m = taylor_measures(gather_boundary_edges(sim.fe), 0.0, TAYLOR_L0,
+                        points=P.x if P.n else None,
+                        point_radius=float(sim.particle_radius().mean()) if P.n else 0.0)
+    n_points = comm.allreduce(int(sim.fe.active.sum())) + P.n
     return {"wall_s": wall, "setup_s": setup, "steps": sim.n, "t_end_s": sim.t,
             "points": n_points, "us_per_point_step": 1e6 * wall / (n_points * sim.n),
             "L_mm": 1e3 * m["L"], "D_mm": 1e3 * m["D"], "W_mm": 1e3 * m["W"],

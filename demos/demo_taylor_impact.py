@@ -22,8 +22,13 @@ from mpi4py import MPI
 from fesph_fenicsx import Settings, Simulation
 from fesph_fenicsx.cases import TAYLOR_L0, taylor_scene
 from fesph_fenicsx.measures import gather_boundary_edges, taylor_measures
-from fesph_fenicsx.output import (ParaViewWriter, Progress, check_writable,
-                                  save_deformation_png, write_history_csv)
+from fesph_fenicsx.output import (
+    ParaViewWriter,
+    Progress,
+    check_writable,
+    save_deformation_png,
+    write_history_csv,
+)
 
 # -
 # ## Parameters (SI units)
@@ -66,11 +71,18 @@ def main(argv=None) -> dict:
     p.add_argument("--paraview", type=int, default=n_paraview,
                    help="number of ParaView outputs over --end-time (0: none)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--particles-per-cell", action="store_true",
+                   help="method sph: one particle per cell instead of the 10 x 63 lattice")
     args = p.parse_args(argv)
     comm = MPI.COMM_WORLD
 
+    # Pure SPH uses the paper's lattice (63 × 10 = 630 particles at resolution 1); one
+    # particle per triangle centroid is an irregular set that is less stable (README).
+    lattice = ({0: (10 * args.resolution, 63 * args.resolution)}
+               if args.method == "sph" and not args.particles_per_cell else None)
     settings = Settings(method=args.method, end_time=args.end_time, cfl=args.cfl,
-                        rest_fraction=None if args.no_rest_stop else rest_fraction)
+                        rest_fraction=None if args.no_rest_stop else rest_fraction,
+                        lattice=lattice)
     out_dir = check_writable(comm, args.out)  # fails now, not after the run
 
     # ## The scene and the run

@@ -326,8 +326,10 @@ class FESolid:
         out[:, 3] = st.sdev[:, 0, 1] * self.active
         return out
 
-    def internal_force(self) -> Array:
-        """Collective. f_int = ∫σ:∇w dV on the current geometry (N), (n_nodes, 2).
+    def internal_force(self, external: Array | None = None) -> Array:
+        """Collective. f_int − f_ext with f_int = ∫σ:∇w dV on the current geometry (N),
+        (n_nodes, 2). ``external``: local nodal forces (N) to subtract, e.g. the reaction of
+        particles on ghost cells; each rank passes only its own cells' share.
 
         The mesh geometry must be current (:meth:`set_geometry`).
         """
@@ -335,6 +337,8 @@ class FESolid:
         arr = self._fint.x.array
         arr[:] = 0.0
         _dolfinx.assemble_vector_into(arr, self._L)
+        if external is not None:
+            arr -= external.ravel()
         _dolfinx.scatter_reverse_add(self._fint.x)  # ghost contributions -> owners
         _dolfinx.scatter_forward(self._fint.x)  # complete force on ghosts for local updates
         return arr.reshape(-1, 2).copy()

@@ -563,3 +563,86 @@ def fe_ghosts(fe, particles, h_factor: float, support: float, nu: float, bulk_so
     cat = [np.concatenate([p[k] for p in parts]) for k in range(10)]
     return GhostSet(x=cat[0], v=cat[1], m=cat[2], rho=cat[3], h=cat[4], c=cat[5],
                     sdev=cat[6], p=cat[7], q=cat[8], ids=cat[9].astype(np.int64))
+
+
+def ghost_reaction(fe, particles, ghosts, force_on_particles: Array, support: float) -> Array:
+    """Local nodal forces (N, (n_nodes, 2)) that return the ghosts' push on the particles to
+    the FE cells, so the FE–particle interaction through the SPH sums conserves momentum.
+
+    ``force_on_particles`` (n, 2) is the part of each particle's force that came from ghost
+    cells, m_i (a_i with ghosts − a_i without). It is shared among the ghosts in the
+    particle's support in proportion to the kernel weights W_ij (Σ_j share = 1, so the sum
+    of the reactions is exactly −Σ_i F_i), and each ghost's share goes to its cell's three
+    nodes in proportion to their mass shares. Only this rank's ghost cells are applied.
+    """
+    from .sph import kernel_W
+
+    out = np.zeros((fe.n_nodes, 2))
+    P = particles
+    if ghosts is None or P.n == 0:
+        return out
+    hg = np.asarray(ghosts.h)
+    R = support * 0.5 * (float(P.h.max()) + float(hg.max()))
+    pairs = cKDTree(P.x).sparse_distance_matrix(cKDTree(ghosts.x), R, output_type="ndarray")
+    i, j = pairs["i"].astype(np.int64), pairs["j"].astype(np.int64)
+    if i.size == 0:
+        return out
+    w = kernel_W(pairs["v"], 0.5 * (P.h[i] + hg[j]))
+    tot = np.bincount(i, weights=w, minlength=P.n)
+    ok = tot[i] > 0.0
+    i, j, w = i[ok], j[ok], w[ok] / tot[i[ok]]
+    react = -force_on_particles[i] * w[:, None]
+    rank_of = np.asarray(ghosts.ids) >> 40
+    mine = rank_of[j] == fe.comm.rank
+    cells = (np.asarray(ghosts.ids)[j[mine]] & ((1 << 40) - 1)).astype(np.int64)
+    frac = fe.node_share[cells] / fe.cell_mass[cells, None]
+    nodes = fe.cells[cells]
+    for a in range(3):
+        for comp in range(2):
+            out[:, comp] += np.bincount(nodes[:, a], weights=react[mine, comp] * frac[:, a],
+                                        minlength=fe.n_nodes)
+    return out
+
+
+def wall_mirror_ghosts(particles, walls, support: float, ids_offset: int = 1 << 50):
+    """Mirror images of the particles near rigid walls, as ghost points (kernel completeness
+    at a wall). Only particles pressing on the wall (normal stress σ_nn < 0) are mirrored,
+    so a wall pushes but never pulls. Returns a GhostSet or None."""
+    from .sph import GhostSet
+
+    P = particles
+    parts = []
+    for k, w in enumerate(walls):
+        n = np.asarray(w.normal, dtype=float)
+        gap = (P.x - np.asarray(w.point)) @ n
+        sig = P.cauchy()
+        snn = np.einsum("i,nij,j->n", n, sig[:, :2, :2], n)
+        sel = np.flatnonzero((gap < support * P.h) & (snn < 0.0))
+        if sel.size == 0:
+            continue
+        Q = np.eye(3)
+        Q[:2, :2] -= 2.0 * np.outer(n, n)
+        x = P.x[sel] - 2.0 * gap[sel, None] * n
+        v = P.v[sel] - 2.0 * (P.v[sel] @ n)[:, None] * n
+        sd = np.einsum("ij,njk,lk->nil", Q, P.sdev[sel], Q)
+        parts.append((x, v, P.m[sel], P.rho[sel], P.h[sel], P.c[sel], sd, P.p[sel], P.q[sel],
+                      ids_offset * (k + 1) + P.id[sel]))
+    if not parts:
+        return None
+    cat = [np.concatenate([p[i] for p in parts]) for i in range(10)]
+    return GhostSet(x=cat[0], v=cat[1], m=cat[2], rho=cat[3], h=cat[4], c=cat[5], sdev=cat[6],
+                    p=cat[7], q=cat[8], ids=cat[9].astype(np.int64))
+
+
+def concat_ghosts(*sets):
+    """One GhostSet from several (None entries skipped); None if all are None."""
+    from .sph import GhostSet
+
+    sets = [g for g in sets if g is not None]
+    if not sets:
+        return None
+    if len(sets) == 1:
+        return sets[0]
+    f = ("x", "v", "m", "rho", "h", "c", "sdev", "p", "q", "ids")
+    return GhostSet(**{k: np.concatenate([np.asarray(getattr(g, k)) for g in sets])
+                       for k in f})

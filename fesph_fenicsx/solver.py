@@ -29,14 +29,17 @@ from .conversion import (
 )
 from .fe import FESolid
 from .interface import (
+    concat_ghosts,
     fe_ghosts,
     find_contacts,
     gather_active_cells,
     gather_nodes,
+    ghost_reaction,
     global_boundary_segments,
     scatter_nodes,
     segment_geometry,
     slide_line_apply,
+    wall_mirror_ghosts,
 )
 from .materials import PointParameters
 from .scene import Scene
@@ -69,8 +72,10 @@ class Settings:
             lattice over the body (default: one particle per cell, same state as the cell).
         convert_anywhere: method "coupled": convert past the conversion strain anywhere, not
             only on a sliding surface (for comparison).
-        ghost_momentum: method "coupled": let ghost cells act in the particles' momentum sums
-            too (they receive no reaction, so this does not conserve momentum).
+        ghost_momentum: method "coupled": ghost cells act in the particles' momentum sums too,
+            and their push is returned to the FE nodes (momentum-conserving two-way
+            coupling); False: ghosts only complete the velocity gradient and the FE feels
+            the particles through the slide lines alone.
         slide_positions: method "coupled": let the slide line also move particle and nodes
             back onto the contact (eq. 3's positional step); off, it corrects velocities only
             (a particle that appears overlapping its neighbours' cells is not kicked out).
@@ -94,8 +99,9 @@ class Settings:
     lattice: dict | None = None
     sph_energy: str = "pairwise"
     convert_anywhere: bool = False
-    ghost_momentum: bool = False
+    ghost_momentum: bool = True
     slide_positions: bool = False
+    wall_mirrors: bool = False
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -212,9 +218,9 @@ class Simulation:
             with self.timers("setup"):
                 self._all_cells_to_particles()
         self._fe_on = self.comm.allreduce(int(self.fe.active.any())) > 0
-        self.f = self._internal_force() if self._fe_on else np.zeros_like(self.fe.x)
-        if self.particles.n:
-            self.a_particles = self._particle_rates(for_momentum=True).dv_dt
+        self._last_ghosts = None
+        self.f = np.zeros_like(self.fe.x)
+        self._forces()
         self.history: list[dict] = []
         self.E0 = self.total_energy()
         self.KE0 = self.kinetic_energy()
@@ -271,11 +277,6 @@ class Simulation:
         return abs(self.total_energy() - self.E0) / max(abs(self.E0), 1e-300)
 
     # -- stages ----------------------------------------------------------------------------
-    def _internal_force(self) -> np.ndarray:
-        with self.timers("force"):
-            self.fe.set_geometry()
-            return self.fe.internal_force()
-
     def _time_step(self) -> float:
         """Collective. CFL time step over cells and particles; also the health check that
         stops a bad run (with time, step and where)."""
@@ -320,27 +321,30 @@ class Simulation:
             self._ppar = PointParameters.gather(self.materials, P.mat)
         return self._ppar
 
-    def _particle_rates(self, for_momentum: bool = False):
+    def _particle_rates(self, for_momentum: bool = False, ghosts: bool = True):
         """SPH rates of the particles at their current state (ALGORITHM.md §3.2).
 
         In the coupled method FE cells near the particles join the sums as ghosts (§5.1) for
-        the velocity gradient; for the momentum they join only if
-        ``settings.ghost_momentum`` (ghosts receive no reaction, so that force would not
-        conserve momentum; the FE–particle contact force comes from the slide lines)."""
+        the velocity gradient; for the momentum too if ``settings.ghost_momentum``, and then
+        the ghosts' push is returned to the FE cells (see :meth:`_forces`)."""
         P = self.particles
         with self.timers("sph_rates"):
             P.c = constitutive.bulk_sound_speed(P.rho, P.p, self._particle_par())
-            ghosts = None
-            use_ghosts = self._coupled and self._fe_on and (
+            gs = None
+            use_ghosts = ghosts and self._coupled and self._fe_on and (
                 not for_momentum or self.settings.ghost_momentum)
             if use_ghosts:
                 with self.timers("ghosts"):
-                    ghosts = fe_ghosts(self.fe, P, self.settings.h_factor,
-                                       self.settings.sph.support, NU[self.mode],
-                                       constitutive.bulk_sound_speed)
-            search = self.search if ghosts is not None or not self._coupled else \
-                self.search_plain
-            rates = compute_rates(P, self.mode, self.settings.sph, ghosts, search)
+                    gs = fe_ghosts(self.fe, P, self.settings.h_factor,
+                                   self.settings.sph.support, NU[self.mode],
+                                   constitutive.bulk_sound_speed)
+            self._last_ghosts = gs
+            search = self.search if gs is not None or not self._coupled else self.search_plain
+            if self.settings.wall_mirrors and self.walls:
+                P.c = P.c  # sound speed is set above; mirrors copy it
+                gs = concat_ghosts(gs, wall_mirror_ghosts(P, self.walls,
+                                                          self.settings.sph.support))
+            rates = compute_rates(P, self.mode, self.settings.sph, gs, search)
         self.timers.seconds["neighbours"] += rates.timings["neighbours"]
         self.timers.calls["neighbours"] += 1
         return rates
@@ -405,10 +409,26 @@ class Simulation:
         self.dt_prev = dt
         self.t += dt
         self.n += 1
-        if self._fe_on:
-            self.f = self._internal_force()
+        self._forces()
+
+    def _forces(self) -> None:
+        """Collective. Particle accelerations and FE nodal forces at the new state; in the
+        coupled method the ghosts' push on the particles goes back to the FE cells."""
+        external = None
         if self.particles.n:
-            self.a_particles = self._particle_rates(for_momentum=True).dv_dt
+            rates = self._particle_rates(for_momentum=True)
+            self.a_particles = rates.dv_dt
+            gs = self._last_ghosts
+            if gs is not None and self.settings.ghost_momentum:
+                plain = self._particle_rates(for_momentum=True, ghosts=False)
+                F = self.particles.m[:, None] * (rates.dv_dt - plain.dv_dt)
+                with self.timers("ghosts"):
+                    external = ghost_reaction(self.fe, self.particles, gs, F,
+                                              self.settings.sph.support)
+        if self._fe_on:
+            with self.timers("force"):
+                self.fe.set_geometry()
+                self.f = self.fe.internal_force(external)
 
     def _fe_predict(self, dt, dt_avg):
         """v^{n+½} = v^{n−½} + Δt̄ M⁻¹(−f_int), constraints, walls, x^{n+1} (kept aside)."""

@@ -99,6 +99,11 @@ class SPHOptions:
         r_min_factor: in axisymmetric mode r is replaced by max(r, r_min_factor·h) in the
             planar volume m/(2πrρ), the hoop rate v_r/r and the hoop forces, 1.
         backend: ``"numba"`` (default, faster, see module docstring) or ``"numpy"``.
+        artificial_stress: ε of Monaghan's (2000) artificial stress against the tensile
+            instability: each pair adds (Rᵢ + Rⱼ) fᵢⱼ⁴ to σᵢ/ρᵢ² + σⱼ/ρⱼ², with
+            R = −ε σ₊/ρ² from the positive (tensile) in-plane principal stresses and
+            fᵢⱼ = W(rᵢⱼ)/W(Δp); 0 switches it off.
+        art_q0: Δp/h of that reference distance (the particle spacing over h).
     """
 
     momentum_form: Literal["symmetric", "corrected"] = "symmetric"
@@ -110,6 +115,8 @@ class SPHOptions:
     cond_tol: float = 1.0e-2  # 1
     r_min_factor: float = 0.05  # 1, fraction of h
     backend: Literal["numpy", "numba"] = "numba"
+    artificial_stress: float = 0.0  # 1, Monaghan's ε (0: off)
+    art_q0: float = 1.0 / 1.5  # 1, reference spacing / h of the artificial stress
 
     def __post_init__(self) -> None:
         if self.momentum_form not in ("symmetric", "corrected"):
@@ -129,6 +136,11 @@ class SPHOptions:
             if not (np.isfinite(value) and value > 0.0):
                 raise ValueError(f"SPHOptions: field {name!r} must be finite and > 0, "
                                  f"got {value!r}")
+        if not (np.isfinite(self.artificial_stress) and self.artificial_stress >= 0.0):
+            raise ValueError("SPHOptions: field 'artificial_stress' must be >= 0, "
+                             f"got {self.artificial_stress!r}")
+        if not (0.0 < self.art_q0 < 2.0):
+            raise ValueError(f"SPHOptions: field 'art_q0' must be in (0, 2), got {self.art_q0!r}")
         if not (0.0 <= self.cond_tol < 1.0):
             raise ValueError(f"SPHOptions: field 'cond_tol' must be in [0, 1), "
                              f"got {self.cond_tol!r}")
@@ -567,9 +579,33 @@ class _PairSums:
     ev: Array  # (n,) ½ Σⱼ m′ⱼ Πᵢⱼ vᵢⱼ·∇ᵢWᵢⱼ ≥ 0, W/kg
 
 
+def _w_shape(q: Array) -> Array:
+    """The cubic B-spline without its normalisation, as a function of q = r/h."""
+    return np.where(q < 1.0, 1.0 - 1.5 * q * q + 0.75 * q**3,
+                    np.where(q < 2.0, 0.25 * (2.0 - q) ** 3, 0.0))
+
+
+def artificial_stress(s3: Array, rho: Array, eps: float) -> Array:
+    """Monaghan's artificial stress R = −ε σ₊/ρ² (in-plane columns rr, zz, rz), Pa m⁶/kg².
+
+    σ₊ keeps the positive (tensile) principal stresses of the in-plane Cauchy stress s3.
+    """
+    c = 0.5 * (s3[:, 0] + s3[:, 1])
+    hd = 0.5 * (s3[:, 0] - s3[:, 1])
+    d = np.sqrt(hd * hd + s3[:, 2] ** 2)
+    safe = np.where(d > 0.0, d, 1.0)
+    cos2 = np.where(d > 0.0, hd / safe, 1.0)
+    sin2 = np.where(d > 0.0, s3[:, 2] / safe, 0.0)
+    r1 = -eps * np.maximum(c + d, 0.0) / rho**2
+    r2 = -eps * np.maximum(c - d, 0.0) / rho**2
+    mean, half = 0.5 * (r1 + r2), 0.5 * (r1 - r2)
+    return np.stack([mean + half * cos2, mean - half * cos2, half * sin2], axis=1)
+
+
 def _pair_sums_numpy(i: IntArray, j: IntArray, n: int, dx: Array, hij: Array, kappa: float,
                      Ve: Array, mpe: Array, rhoe: Array, ve: Array, se: Array, ce: Array,
-                     alpha: float, beta: float, eps: float, corrected: bool) -> _PairSums:
+                     alpha: float, beta: float, eps: float, corrected: bool,
+                     art: Array | None = None, wq0: float = 0.0) -> _PairSums:
     """Pair sums by vectorised pair arrays and ``np.bincount`` scatter-adds.
 
     For a pair (i, j), xᵢⱼ = xᵢ − xⱼ, vᵢⱼ = vᵢ − vⱼ, g = ∇ᵢWᵢⱼ(xᵢⱼ, κh_ij/2) = −∇ⱼWⱼᵢ:
@@ -617,6 +653,9 @@ def _pair_sums_numpy(i: IntArray, j: IntArray, n: int, dx: Array, hij: Array, ka
     # symmetric stress term T g with T = σᵢ/ρᵢ² + σⱼ/ρⱼ²; s columns (rr, zz, rz)
     ri2, rj2 = rhoe[i] ** 2, rhoe[j] ** 2
     T = se[i] / ri2[:, None] + se[j] / rj2[:, None]
+    if art is not None and wq0 > 0.0:
+        fn = (_w_shape(np.sqrt(r2) / he) / wq0) ** 4
+        T = T + (art[i] + art[j]) * fn[:, None]
     Tg = np.stack([T[:, 0] * g[:, 0] + T[:, 2] * g[:, 1],
                    T[:, 2] * g[:, 0] + T[:, 1] * g[:, 1]], axis=1)
     mi, mj = mpe[i], mpe[j]
@@ -634,7 +673,7 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
 
     @_nb.njit(cache=True, fastmath=False)
     def _pair_loop(i, j, n, dx, hij, kappa, Ve, mpe, rhoe, ve, se, ce, alpha, beta, eps,
-                   corrected, A, Gv, Gs, Fs, Fv, es, ev):  # pragma: no cover - compiled
+                   corrected, art, wq0, A, Gv, Gs, Fs, Fv, es, ev):  # pragma: no cover
         norm = 10.0 / (7.0 * np.pi)
         for k in range(i.shape[0]):
             a = i[k]
@@ -697,6 +736,17 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
             T0 = se[a, 0] / ra2 + se[b, 0] / rb2
             T1 = se[a, 1] / ra2 + se[b, 1] / rb2
             T2 = se[a, 2] / ra2 + se[b, 2] / rb2
+            if wq0 > 0.0:
+                if q < 1.0:
+                    ws = 1.0 - 1.5 * q * q + 0.75 * q * q * q
+                else:
+                    ws = 0.25 * (2.0 - q) * (2.0 - q) * (2.0 - q)
+                fn = ws / wq0
+                fn = fn * fn
+                fn = fn * fn
+                T0 += (art[a, 0] + art[b, 0]) * fn
+                T1 += (art[a, 1] + art[b, 1]) * fn
+                T2 += (art[a, 2] + art[b, 2]) * fn
             t0 = T0 * g0 + T2 * g1
             t1 = T2 * g0 + T1 * g1
             ma = mpe[a]
@@ -724,17 +774,20 @@ except ImportError:  # pragma: no cover
 
 def _pair_sums_numba(i: IntArray, j: IntArray, n: int, dx: Array, hij: Array, kappa: float,
                      Ve: Array, mpe: Array, rhoe: Array, ve: Array, se: Array, ce: Array,
-                     alpha: float, beta: float, eps: float, corrected: bool) -> _PairSums:
+                     alpha: float, beta: float, eps: float, corrected: bool,
+                     art: Array | None = None, wq0: float = 0.0) -> _PairSums:
     """Same sums as :func:`_pair_sums_numpy`, one compiled sequential loop over pairs."""
     if not HAVE_NUMBA:
         return _pair_sums_numpy(i, j, n, dx, hij, kappa, Ve, mpe, rhoe, ve, se, ce,
-                                alpha, beta, eps, corrected)
+                                alpha, beta, eps, corrected, art, wq0)
+    if art is None:
+        art, wq0 = np.zeros((1, 3)), 0.0
     out = _PairSums(A=np.zeros((n, 2, 2)), Gv=np.zeros((n, 2, 2)), Gs=np.zeros((n, 3, 2)),
                     Fs=np.zeros((n, 2)), Fv=np.zeros((n, 2)), es=np.zeros(n), ev=np.zeros(n))
     _pair_loop(i, j, n, np.ascontiguousarray(dx), hij, float(kappa), Ve, mpe, rhoe,
                np.ascontiguousarray(ve), np.ascontiguousarray(se), ce, float(alpha),
-               float(beta), float(eps), bool(corrected), out.A, out.Gv, out.Gs, out.Fs, out.Fv,
-               out.es, out.ev)
+               float(beta), float(eps), bool(corrected), np.ascontiguousarray(art), float(wq0),
+               out.A, out.Gv, out.Gs, out.Fs, out.Fv, out.es, out.ev)
     return out
 
 
@@ -903,8 +956,12 @@ def compute_rates(particles: ParticleSet, mode: GeometryMode,
     t3 = time.perf_counter()
     corrected = opt.momentum_form == "corrected"
     sums_fn = _pair_sums_numba if opt.backend == "numba" else _pair_sums_numpy
+    art, wq0 = None, 0.0
+    if opt.artificial_stress > 0.0:
+        art = artificial_stress(se, rhoe, opt.artificial_stress)  # mirrors: R_rz flips with σ_rz
+        wq0 = float(_w_shape(np.array([opt.art_q0]))[0])
     S = sums_fn(i, j, n, dx, hij, opt.support, Ve, mpe, rhoe, ve, se, ce, opt.alpha,
-                opt.beta, opt.eps_visc, corrected)
+                opt.beta, opt.eps_visc, corrected, art, wq0)
     t4 = time.perf_counter()
     # corrected velocity gradient, D, W
     A_inv, bad = correction_inverse(S.A, opt.cond_tol)

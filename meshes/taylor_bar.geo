@@ -1,6 +1,6 @@
 // Taylor bar of the paper's §4.1, axisymmetric (x = r, y = z), SI units (m).
 // Structured: nr x nz quads, each split into triangles. Parameters (override with
-// fesph_fenicsx.scene.gmsh_model_from_geo(path, {"nr": 14, ...}) or gmsh -setnumber):
+// fesph_fenicsx.scene.Scene.from_file(path, ..., parameters={"nr": 14, ...}) or gmsh -setnumber):
 //   R, L        radius and length of the bar, m
 //   nr, nz      quads across the radius and along the length (paper: 7 x 47)
 //   diagonal    0 = alternating diagonals ("Alternate"), 1 = all one way ("Right")

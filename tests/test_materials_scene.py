@@ -8,8 +8,8 @@ import math
 import dolfinx.mesh
 import numpy as np
 import pytest
-import ufl
 
+from fesph_fenicsx import _dolfinx
 from fesph_fenicsx.materials import PRESETS, TAYLOR_STEEL, Material
 from fesph_fenicsx.scene import Body, Scene
 from fesph_fenicsx.solver import Settings
@@ -69,9 +69,7 @@ def degenerate_mesh(comm):
     cells = np.array([[0, 4, 3], [4, 1, 2], [4, 2, 3], [0, 1, 4]], dtype=np.int64)
     if comm.rank != 0:
         x, cells = np.zeros((0, 2)), np.zeros((0, 3), dtype=np.int64)
-    domain = ufl.Mesh(ufl.VectorElement("Lagrange", ufl.triangle, 1))
-    return dolfinx.mesh.create_mesh(comm, cells, x, domain,
-                                    ghost_mode=dolfinx.mesh.GhostMode.none)
+    return _dolfinx.create_p1_mesh(comm, cells, x)
 
 
 def test_zero_area_cell(comm, mode, make_tags):
