@@ -439,6 +439,10 @@ class Simulation:
             v = v_old.copy()
             v[act] -= dt_avg * self.f[act] / fe.mass[act, None]
             v[fe.fixed] = 0.0
+            # Nodes that left the FE system (no active cell) stay where they are, so the
+            # deactivated cells around them never collapse (a zero-area cell would give the
+            # assembly a singular Jacobian even with zero stress).
+            v[~act] = 0.0
         with self.timers("contact"):
             self.booked["contact"] += self._wall_constraint(fe.x, v_old, v, fe.mass, dt,
                                                             n_owned=fe.n_owned_nodes)

@@ -104,6 +104,10 @@ class SPHOptions:
             R = −ε σ₊/ρ² from the positive (tensile) in-plane principal stresses and
             fᵢⱼ = W(rᵢⱼ)/W(Δp); 0 switches it off.
         art_q0: Δp/h of that reference distance (the particle spacing over h).
+        axis_blend: axisymmetric: within axis_blend·h of the axis D_θθ blends linearly from
+            v_r/r to D_rr, its value on the axis (0: off). Default 2 (the kernel support):
+            without it near-axis rings of the Taylor foot are driven off the axis and the
+            coupled run blows up; measurements in benchmarks/MEASUREMENTS.md.
     """
 
     momentum_form: Literal["symmetric", "corrected"] = "symmetric"
@@ -116,6 +120,7 @@ class SPHOptions:
     r_min_factor: float = 0.05  # 1, fraction of h
     backend: Literal["numpy", "numba"] = "numba"
     artificial_stress: float = 0.0  # 1, Monaghan's ε (0: off)
+    axis_blend: float = 2.0  # 1, fraction of h over which D_θθ blends to D_rr at the axis
     art_q0: float = 1.0 / 1.5  # 1, reference spacing / h of the artificial stress
 
     def __post_init__(self) -> None:
@@ -972,6 +977,12 @@ def compute_rates(particles: ParticleSet, mode: GeometryMode,
     Wsp[:, :2, :2] = 0.5 * (L - L.transpose(0, 2, 1))
     if axi:
         D[:, 2, 2] = v[:, 0] / r_eff
+        if opt.axis_blend > 0.0:
+            # Within axis_blend·h of the axis, v_r/r is noise over a small r, while on the
+            # axis D_θθ = ∂v_r/∂r exactly: blend linearly to D_rr so hoop and radial rates
+            # stay consistent there (otherwise σ_rr − σ_θθ drives rings off the axis).
+            wgt = np.minimum(x[:, 0] / (opt.axis_blend * h), 1.0)
+            D[:, 2, 2] = wgt * D[:, 2, 2] + (1.0 - wgt) * D[:, 0, 0]
     trD = D[:, 0, 0] + D[:, 1, 1] + D[:, 2, 2]
     drho = -rho * trD
     # momentum
