@@ -1,12 +1,13 @@
 # # Taylor impact: a steel bar onto a rigid wall (Wang, Wang & Bian 2007, §4.1)
 #
-# A steel bar (D₀ = 7.6 mm, L₀ = 25.4 mm) hits a rigid, frictionless wall at 221 m/s. The
-# model is axisymmetric: x[0] = r, x[1] = z, the wall is the plane z = 0. The run goes on
-# until the bar has come to rest (kinetic energy below 1 % of its initial value) and then
-# reports Table 1's measures: the final length L, the impact-face diameter D and the
-# diameter W at 0.2 L₀ from the wall.
+# A steel bar (D₀ = 7.6 mm, L₀ = 25.4 mm) hits a rigid, frictionless wall at 221 m/s. With
+# the coupled method (the default) every cell starts as a finite element; cells at the wall
+# whose plastic strain passes 0.5 become SPH particles. The model is axisymmetric: x[0] = r,
+# x[1] = z, the wall is the plane z = 0. The run goes on until the bar has come to rest
+# (kinetic energy below 1 % of its initial value) and then reports Table 1's measures: the
+# final length L, the impact-face diameter D and the diameter W at 0.2 L₀ from the wall.
 #
-# Run: `python3 demos/demo_taylor_impact.py --method fe --resolution 1` (see `--help`).
+# Run: `python3 demos/demo_taylor_impact.py --method coupled --resolution 1` (see `--help`).
 # Under MPI: `mpirun -n 2 python3 demos/demo_taylor_impact.py`.
 
 # +
@@ -34,7 +35,7 @@ from fesph_fenicsx.output import (
 # ## Parameters (SI units)
 
 # +
-method = "fe"  # "fe" (erosion), "sph" or "coupled"
+method = "coupled"  # "coupled" (the paper's method), "fe" (erosion) or "sph"
 resolution = 1  # 1 = the paper's 7 x 47 quads split into 658 triangles (0.54 mm)
 diagonal = "alternate"  # how each quad is split: "alternate" or "right"
 end_time = 150e-6  # s, upper bound; the run stops earlier once the bar is at rest
@@ -88,20 +89,24 @@ def main(argv=None) -> dict:
     # ## The scene and the run
     scene = taylor_scene(comm, args.resolution, args.diagonal)
     sim = Simulation(scene, settings, history_measures=taylor_history)
-    writer = (ParaViewWriter(comm, out_dir, sim.fe, sim.particles or None)
+    writer = (ParaViewWriter(comm, out_dir, sim.fe, sim.output_particles())
               if args.paraview else None)
     pv_dt = args.end_time / max(args.paraview, 1)
     pending = {"pv": 0.0, "figs": [t for t in figure_times if t < args.end_time]}
+    particles_at = {}  # figure time -> particle count (the paper reports counts at its times)
 
     def outputs(sim: Simulation) -> None:
+        for t_fig in figure_times:
+            if t_fig not in particles_at and sim.t >= t_fig:
+                particles_at[t_fig] = sim.particles.n
         if writer is not None and sim.t >= pending["pv"]:
-            writer.particles = sim.particles if sim.particles.n else None
+            writer.particles = sim.output_particles()
             writer.write(sim.t)
             pending["pv"] += pv_dt
         if pending["figs"] and sim.t >= pending["figs"][0]:
             t_fig = pending["figs"].pop(0)
             save_deformation_png(out_dir / f"deformation_{t_fig * 1e6:.0f}us.png", sim.fe,
-                                 sim.particles if sim.particles.n else None,
+                                 sim.output_particles(),
                                  f"{args.method}, t = {sim.t * 1e6:.1f} us")
 
     progress = Progress(comm, args.end_time, enabled=False if args.quiet else None)
@@ -113,8 +118,7 @@ def main(argv=None) -> dict:
         if not writer.times or sim.t > writer.times[-1]:
             writer.write(sim.t)
         writer.close()
-    save_deformation_png(out_dir / "deformation_final.png", sim.fe,
-                         sim.particles if sim.particles.n else None,
+    save_deformation_png(out_dir / "deformation_final.png", sim.fe, sim.output_particles(),
                          f"{args.method}, final, t = {sim.t * 1e6:.1f} us")
 
     # ## Table 1's measures, from the outline of the deformed bar
@@ -128,6 +132,7 @@ def main(argv=None) -> dict:
         "n_cells": comm.allreduce(int(sim.fe.n_cells)),
         "n_active_cells": comm.allreduce(int(sim.fe.active.sum())),
         "n_particles": P.n,
+        **{f"n_particles_{t * 1e6:.0f}us": particles_at.get(t) for t in figure_times},
         "steps": sim.n, "end_time_s": sim.t, "wall_time_s": wall,
         "energy_error": sim.energy_error(), "ranks": comm.size,
     }

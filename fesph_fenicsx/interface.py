@@ -532,37 +532,65 @@ def scatter_nodes(fe, nodes: GatheredNodes, x: Array, v: Array) -> None:
     fe.v[here] = v[pos[here]]
 
 
-def fe_ghosts(fe, particles, h_factor: float, support: float, nu: float, bulk_sound_speed):
+def fe_ghosts(fe, particles, h_factor: float, support: float, nu: float, bulk_sound_speed,
+              cells: IntArray | None = None):
     """Collective. Active FE cells whose centroid lies in the support of a real particle,
     as ghost ("virtual") particles (paper §3.3, ALGORITHM.md §5.1): the cell's mass, density
     and stress, the mean of its nodes' positions and velocities, h from eq. (2) with
     h₀ = h_factor √A₀. They take part in the particles' sums and are moved by FE.
-    Replicated on every rank (like the particles). Returns (GhostSet or None, count)."""
+    Replicated on every rank (like the particles).
+
+    Args:
+        cells: this rank's ghost cells from an earlier call in the same step (the search is
+            then skipped and only the values are refreshed), or None to search.
+
+    Returns:
+        (GhostSet or None, this rank's ghost cells).
+    """
     from scipy.spatial import cKDTree
 
     from .sph import GhostSet
 
     P = particles
-    act = np.flatnonzero(fe.active)
     data = None
-    if P.n and act.size:
-        xc = fe.x[fe.cells[act]].mean(axis=1)
-        h_c = h_factor * np.sqrt(fe.area0[act]) * (
-            fe.par.rho0[act] / fe.state.rho[act]) ** (1.0 / nu)
-        reach = support * 0.5 * (float(P.h.max()) + h_c.max())
-        d, _ = cKDTree(P.x).query(xc, distance_upper_bound=reach)
-        near = np.isfinite(d)
-        c = act[near]
+    if cells is None:
+        act = np.flatnonzero(fe.active)
+        cells = np.zeros(0, dtype=np.int64)
+        if P.n and act.size:
+            xc = fe.x[fe.cells[act]].mean(axis=1)
+            h_c = h_factor * np.sqrt(fe.area0[act]) * (
+                fe.par.rho0[act] / fe.state.rho[act]) ** (1.0 / nu)
+            reach = support * 0.5 * (float(P.h.max()) + h_c.max())
+            d, _ = cKDTree(P.x).query(xc, distance_upper_bound=reach)
+            cells = act[np.isfinite(d)]
+    c = cells[fe.active[cells]]
+    if c.size:
         st = fe.state
-        data = (xc[near], fe.v[fe.cells[c]].mean(axis=1), fe.cell_mass[c], st.rho[c],
-                h_c[near], bulk_sound_speed(st.rho[c], st.p[c], fe.par.take(c)),
+        h_c = h_factor * np.sqrt(fe.area0[c]) * (fe.par.rho0[c] / st.rho[c]) ** (1.0 / nu)
+        data = (fe.x[fe.cells[c]].mean(axis=1), fe.v[fe.cells[c]].mean(axis=1),
+                fe.cell_mass[c], st.rho[c], h_c,
+                bulk_sound_speed(st.rho[c], st.p[c], fe.par.take(c)),
                 st.sdev[c], st.p[c], st.q[c], fe.comm.rank * (1 << 40) + c)
     parts = [p for p in fe.comm.allgather(data) if p is not None]
-    if not parts or sum(p[0].shape[0] for p in parts) == 0:
-        return None
+    if not parts:
+        return None, cells
     cat = [np.concatenate([p[k] for p in parts]) for k in range(10)]
     return GhostSet(x=cat[0], v=cat[1], m=cat[2], rho=cat[3], h=cat[4], c=cat[5],
-                    sdev=cat[6], p=cat[7], q=cat[8], ids=cat[9].astype(np.int64))
+                    sdev=cat[6], p=cat[7], q=cat[8], ids=cat[9].astype(np.int64)), cells
+
+
+def gather_cells_near(fe, points: Array, radius: float) -> Array:
+    """Collective. Node positions (k, 3, 2) of the active cells (all ranks) whose centroid
+    lies within ``radius`` of one of ``points`` (replicated on every rank)."""
+    from scipy.spatial import cKDTree
+
+    act = np.flatnonzero(fe.active)
+    tri = np.zeros((0, 3, 2))
+    if points.shape[0] and act.size:
+        xc = fe.x[fe.cells[act]].mean(axis=1)
+        d, _ = cKDTree(points).query(xc, distance_upper_bound=radius)
+        tri = fe.x[fe.cells[act[np.isfinite(d)]]]
+    return np.concatenate(fe.comm.allgather(tri))
 
 
 def ghost_reaction(fe, particles, ghosts, force_on_particles: Array, support: float) -> Array:

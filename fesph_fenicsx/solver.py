@@ -32,7 +32,7 @@ from .interface import (
     concat_ghosts,
     fe_ghosts,
     find_contacts,
-    gather_active_cells,
+    gather_cells_near,
     gather_nodes,
     ghost_reaction,
     global_boundary_segments,
@@ -219,6 +219,7 @@ class Simulation:
                 self._all_cells_to_particles()
         self._fe_on = self.comm.allreduce(int(self.fe.active.any())) > 0
         self._last_ghosts = None
+        self._ghost_cells, self._ghost_step = None, -1
         self.f = np.zeros_like(self.fe.x)
         self._forces()
         self.history: list[dict] = []
@@ -245,6 +246,12 @@ class Simulation:
 
     def n_particles(self) -> int:
         return self.particles.n
+
+    def output_particles(self):
+        """The particle set for writers and figures that gather from all ranks: the particles
+        are replicated on every rank, so only rank 0 hands them on (None elsewhere, and
+        None when there are none)."""
+        return self.particles if self.particles.n and self.comm.rank == 0 else None
 
     def particle_radius(self) -> np.ndarray:
         """Half the particle spacing, h₀/(2 h_factor) (m): the particle's reach to a wall."""
@@ -335,9 +342,13 @@ class Simulation:
                 not for_momentum or self.settings.ghost_momentum)
             if use_ghosts:
                 with self.timers("ghosts"):
-                    gs = fe_ghosts(self.fe, P, self.settings.h_factor,
-                                   self.settings.sph.support, NU[self.mode],
-                                   constitutive.bulk_sound_speed)
+                    # The search runs once a step (the first call); later calls in the same
+                    # step only refresh the cells' values.
+                    cached = self._ghost_cells if self._ghost_step == self.n else None
+                    gs, self._ghost_cells = fe_ghosts(
+                        self.fe, P, self.settings.h_factor, self.settings.sph.support,
+                        NU[self.mode], constitutive.bulk_sound_speed, cells=cached)
+                    self._ghost_step = self.n
             self._last_ghosts = gs
             search = self.search if gs is not None or not self._coupled else self.search_plain
             if self.settings.wall_mirrors and self.walls:
@@ -606,7 +617,7 @@ class Simulation:
             if hits.slave.size == 0:
                 return
             d_true = hits.depth - R  # > 0: centre inside the true segment line
-            _, tri = gather_active_cells(fe)
+            tri = gather_cells_near(fe, P.x[hits.slave], 4.0 * R + float(P.h.max()))
             inside = points_in_triangles(P.x[hits.slave], tri)
             keep = (d_true <= 0.0) | inside
             if not keep.any():

@@ -156,7 +156,10 @@ def test_two_body_energy():
     """Kinetic + internal energy of the collision is conserved within 2 % (the bound the
     Taylor runs meet: 0.47 % for SPH, 0.05 % for FE). The pairwise energy rate is the one
     the symmetric form conserves in the continuous-time limit; what is left is the
-    explicit scheme's time error, which a consistent leapfrog keeps bounded (O(Δt²))."""
+    explicit scheme's time error, which a consistent leapfrog keeps bounded (O(Δt²)).
+    Measured at the default settings: 5.6 % lost (1.1 % at CFL 0.1; 0.5 % with
+    sph_energy="constitutive"); the loss matches Σ_steps ½Δt² Σ m|a|² to 6 %, i.e. the
+    energy rate is evaluated with v^{n+½} instead of the time-centred velocity."""
     r = collision(MPI.COMM_WORLD)
     assert r["energy_error"] < 0.02, (
         f"energy error {r['energy_error']:.4%} after {r['steps']} steps "
@@ -242,7 +245,11 @@ def test_taylor_sph_paper_resolution():
 def test_taylor_sph_refinement():
     """2 520 particles (20 × 126) run to rest without blowing up, and L, D, W change by less
     than 5 % from the 630-particle run (the FE run changes D and W by less than that under
-    the same refinement, test_fe_physics)."""
+    the same refinement, test_fe_physics). A blown-up run is stopped by :func:`_guard`, so
+    this fails in ≈ 20 s instead of crawling on. Measured: it blows up at 27–29 µs (tension
+    down to −10 GPa by 25 µs; a particle near the foot, r ≈ 0.4–0.7 mm, z ≈ 0.4–1.8 mm,
+    reaches > 900 m/s; density 1 900–12 000 kg/m³; Δt collapses), as ALGORITHM.md §3.2
+    records for an independent implementation."""
     comm = MPI.COMM_WORLD
     coarse, fine = taylor_sph(comm), taylor_sph(comm, FINE_LATTICE)
     assert fine["blow_up"] is None, fine["blow_up"]
@@ -298,7 +305,7 @@ def test_bad_lattice(scene, lattice, words):
 
 @pytest.mark.parametrize("h_factor", [0.0, -1.5, math.nan])
 def test_bad_h_factor(h_factor):
-    with pytest.raises(ValueError, match="h_factor"):
+    with pytest.raises(ValueError, match="field 'h_factor'"):
         Settings(method="sph", h_factor=h_factor)
 
 
