@@ -61,8 +61,9 @@ def lattice_particle_data(fe, body: int, counts: tuple[int, int], h_factor: floa
             half a lattice cell area per boundary point, or no point falls inside).
     """
     nx, ny = (int(c) for c in counts)
-    if nx < 1 or ny < 1:
-        raise ValueError(f"lattice: particle counts must be >= 1, got {counts!r}")
+    if nx < 2 or ny < 2:
+        raise ValueError(f"lattice: particle counts must be >= 2 in each direction (a kernel "
+                         f"needs neighbours), got {counts!r} for body {body}")
     comm = fe.comm
     sel = fe.body == body
     tri = fe.x[fe.cells[sel]]

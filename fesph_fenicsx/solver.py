@@ -66,6 +66,8 @@ class Settings:
         history_interval: simulated time between history rows, s (None: end_time/400).
         erosion: erode failed cells (§6); None means "only for method fe".
         max_steps: safety limit on the number of steps.
+        dt_min_fraction: stop (InstabilityError) when the time step falls below this
+            fraction of the first one, as LS-DYNA's DTMIN does.
         sph: options of the SPH rate evaluation (kernel, viscosity, momentum form).
         h_factor: h₀ / (cell or lattice size), ALGORITHM.md §3.2 [choice] 1.2–1.5.
         lattice: method "sph" only: body index -> (n_x, n_y) particle counts on a regular
@@ -94,6 +96,7 @@ class Settings:
     history_interval: float | None = None  # s
     erosion: bool | None = None
     max_steps: int = 10_000_000
+    dt_min_fraction: float = 1e-3
     sph: SPHOptions = dataclasses.field(default_factory=SPHOptions)
     h_factor: float = H_FACTOR
     lattice: dict | None = None
@@ -118,6 +121,9 @@ class Settings:
             raise ValueError("Settings: fields 'Cq' and 'Cl' must be >= 0")
         if self.history_interval is not None and not self.history_interval > 0:
             raise ValueError("Settings: field 'history_interval' must be > 0 s")
+        if not (0 < self.dt_min_fraction < 1):
+            raise ValueError("Settings: field 'dt_min_fraction' must be in (0, 1), "
+                             f"got {self.dt_min_fraction!r}")
         if self.max_steps < 1:
             raise ValueError("Settings: field 'max_steps' must be >= 1")
         if not (self.h_factor > 0 and math.isfinite(self.h_factor)):
@@ -220,6 +226,7 @@ class Simulation:
         self._fe_on = self.comm.allreduce(int(self.fe.active.any())) > 0
         self._last_ghosts = None
         self._ghost_cells, self._ghost_step = None, -1
+        self._de_at_n = np.zeros(0)
         self.f = np.zeros_like(self.fe.x)
         self._forces()
         self.history: list[dict] = []
@@ -310,6 +317,14 @@ class Simulation:
         if out[1] < 0:
             self._raise_collective()
         dt = s.cfl * out[0]
+        if self.n == 0:
+            self._dt0 = dt
+        elif dt < s.dt_min_fraction * self._dt0:
+            # A blow-up that stays finite shows as a collapsing time step: stop it here.
+            self._pending_error = (f"time step collapsed to {dt:.3e} s, below "
+                                   f"{s.dt_min_fraction:g} x the first step {self._dt0:.3e} s"
+                                   f" (Settings.dt_min_fraction)")
+            self._raise_collective()
         return min(dt, s.end_time - self.t) if self.t + dt > s.end_time else dt
 
     def _check_particles(self) -> None:
@@ -429,6 +444,7 @@ class Simulation:
         if self.particles.n:
             rates = self._particle_rates(for_momentum=True)
             self.a_particles = rates.dv_dt
+            self._de_at_n = rates.de_dt  # the energy rate that pairs with aⁿ (at xⁿ, σⁿ)
             gs = self._last_ghosts
             if gs is not None and self.settings.ghost_momentum:
                 plain = self._particle_rates(for_momentum=True, ghosts=False)
@@ -520,7 +536,14 @@ class Simulation:
                 constitutive.update(state, rho_new, rates.D, rates.W, dt, par)
                 if self.settings.sph_energy == "pairwise":
                     # The energy rate that the symmetric momentum form conserves exactly.
-                    P.e = e_old + dt * rates.de_dt
+                    # Time-centred: the rate at (xⁿ, σⁿ, v^{n−½}) that pairs with aⁿ and
+                    # the one at (x^{n+1}, σⁿ, v^{n+½}); with the second alone the balance
+                    # misses ½Δt² Σ m|a|² every step.
+                    de = rates.de_dt.copy()
+                    prev = self._de_at_n
+                    k = min(prev.shape[0], de.shape[0])
+                    de[:k] = 0.5 * (de[:k] + prev[:k])
+                    P.e = e_old + dt * de
                     P.p = constitutive.pressure(P.rho, P.e, par)
                 else:
                     P.e = P.e + dt * rates.de_visc_dt

@@ -73,7 +73,7 @@ def check_run(out: Path, ranks: int) -> dict:
     summary = json.loads(summary_path.read_text())
     missing = [k for k in SUMMARY_KEYS if k not in summary]
     assert not missing, f"summary.json lacks {missing}"
-    assert summary["method"] == "fe"
+    assert summary["method"] == "coupled"  # the demo's default, the paper's method
     assert summary.get("ranks") == ranks
     for k in SUMMARY_KEYS[1:]:
         assert math.isfinite(summary[k]), f"{k} = {summary[k]!r}"
@@ -83,7 +83,8 @@ def check_run(out: Path, ranks: int) -> dict:
     assert summary["D_mm"] > 7.6
     assert 7.0 < summary["W_mm"] < 10.0
     assert summary["n_cells"] == N_CELLS
-    assert summary["n_particles"] == 0
+    # Every converted cell became exactly one particle.
+    assert summary["n_particles"] + summary["n_active_cells"] == N_CELLS
     assert summary["steps"] > 0
     assert summary["end_time_s"] == pytest.approx(END_TIME, rel=0.05)
     assert summary["wall_time_s"] > 0

@@ -1,0 +1,330 @@
+"""The coupled FE–SPH method: conversion (ALGORITHM.md §4), the interface (§5) and the Taylor
+impact of §7 with cells converting into particles."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+from mpi4py import MPI
+
+from fesph_fenicsx.cases import TAYLOR_L0, taylor_scene
+from fesph_fenicsx.conversion import sliding_surface_cells
+from fesph_fenicsx.materials import TAYLOR_STEEL
+from fesph_fenicsx.measures import gather_boundary_edges, taylor_measures
+from fesph_fenicsx.scene import RigidWall
+from fesph_fenicsx.solver import InstabilityError, Settings, Simulation
+from fesph_fenicsx.sph import (
+    NeighbourSearch,
+    _pair_sums_numpy,
+    apply_correction,
+    compute_rates,
+    correction_inverse,
+    planar_volume,
+)
+
+EPS = np.finfo(np.float64).eps
+EXTENT = (4e-3, 6e-3)  # m, the rectangle [0, Lx] x [0, Ly] of the small scenes
+N_QUADS = (8, 12)  # quads across and along it (each split into two triangles): 0.5 mm cells
+DX, DY = EXTENT[0] / N_QUADS[0], EXTENT[1] / N_QUADS[1]
+FLOOR = RigidWall((0.0, 0.0), (0.0, 1.0))  # the rigid wall y = 0 under the rectangle
+PAST_CONVERSION = 0.6  # plastic strain set on cells that should convert, > 0.5 (§4)
+
+
+def global_sum(comm, value):
+    return comm.allreduce(value, op=MPI.SUM)
+
+
+def cells_in_box(fe, lo, hi) -> np.ndarray:
+    """Local cells whose centroid lies in the box [lo, hi] (m): a rank-independent choice."""
+    c = fe.centroid()
+    return np.all((c >= np.asarray(lo)) & (c <= np.asarray(hi)), axis=1)
+
+
+def smooth_velocity(x: np.ndarray) -> np.ndarray:
+    """A smooth, non-affine velocity field (m/s) of O(100 m/s), a function of the position
+    only (so owners and ghost copies of a node on different ranks agree)."""
+    X, Y = x[:, 0] / EXTENT[0], x[:, 1] / EXTENT[1]
+    return np.stack([30.0 * np.sin(5.0 * Y + 0.3) + 20.0 * np.cos(4.0 * X),
+                     -100.0 + 40.0 * np.cos(3.0 * X * Y + 7.0 * Y)], axis=1)
+
+
+# -- 1. conversion conserves mass, momentum and energy ---------------------------------------
+@pytest.mark.parametrize("mode", ["plane_strain", "axisymmetric"])
+def test_conversion_conserves_mass_momentum_energy(make_scene, mode):
+    """A band of cells across the body and a strip along its x = 0 side (the axis in
+    axisymmetric mode) convert on a moving body: FE mass and momentum lost equal the
+    particles' (§4: each node loses its share with its own velocity, the particle moves with
+    the share-weighted mean), and the kinetic energy lost by averaging reappears as the
+    particles' internal energy, so kinetic + internal + booked energy is unchanged."""
+    sim = Simulation(make_scene(mode, n=N_QUADS, extent=EXTENT, velocity=(0.0, -100.0)),
+                     Settings(method="coupled", convert_anywhere=True))
+    fe, comm = sim.fe, sim.comm
+    v = smooth_velocity(fe.x)
+    v[fe.fixed] = 0.0
+    fe.v = v
+    fe.state.e[:] = 1e3 * (1.0 + np.arange(fe.n_cells) % 3)  # J/kg, so IE is not all zero
+    pick = (cells_in_box(fe, (0.0, 2.0 * DY), (EXTENT[0], 4.0 * DY))
+            | cells_in_box(fe, (0.0, 0.0), (DX, EXTENT[1])))
+    fe.state.eps_p[pick] = PAST_CONVERSION
+    n_pick = global_sum(comm, int(pick.sum()))
+    o = fe.owned_nodes()
+
+    def fe_totals():
+        mass = global_sum(comm, float(fe.mass[o].sum()))
+        mom = global_sum(comm, fe.momentum())
+        mom_scale = global_sum(comm, float((fe.mass[o] * np.abs(fe.v[o]).max(axis=1)).sum()))
+        return mass, mom, mom_scale
+
+    mass0, mom0, mom_scale = fe_totals()
+    ke0, ie0, total0 = sim.kinetic_energy(), sim.internal_energy(), sim.total_energy()
+    sim._convert()
+    mass1, mom1, _ = fe_totals()
+    P = sim.particles
+
+    assert P.n == n_pick > 0
+    assert sim.conversions == 1
+    assert global_sum(comm, int((fe.active & pick).sum())) == 0
+    assert sim._converted[pick].all()
+    # Mass: the same O(10²) positive node shares summed in two orders; each order is exact to
+    # a few ulp of the total, so 16 eps of the body's mass is a round-off bound (seen: < 1).
+    assert abs((mass0 - mass1) - P.m.sum()) <= 16 * EPS * mass0
+    # Momentum: sums of O(10²) signed products m v; bounded by a few ulp of Σ m|v|
+    # (16 eps of it; seen: < 1 eps), not of the net momentum (which may nearly cancel).
+    p_particles = (P.m[:, None] * P.v).sum(axis=0)
+    assert np.all(np.abs((mom0 - mom1) - p_particles) <= 16 * EPS * mom_scale)
+    assert np.all(np.abs(sim.momentum() - mom0) <= 16 * EPS * mom_scale)
+    # Energy: the averaging loss Σ ½m_a|v_a|² − ½m|v̄|² is a difference of O(10²) terms of
+    # the size of the kinetic energy; 64 eps of KE + IE bounds the round-off (seen: < 1 eps).
+    ke1, ie1 = sim.kinetic_energy(), sim.internal_energy()
+    assert ke0 - ke1 > 1e-3 * ke0  # the averaging loss is real, not round-off ...
+    assert abs((ke0 - ke1) - (ie1 - ie0)) <= 64 * EPS * (ke0 + ie0)  # ... and booked as IE
+    assert abs(sim.total_energy() - total0) <= 64 * EPS * total0
+
+
+# -- 2. the sliding-surface condition ---------------------------------------------------------
+@pytest.mark.parametrize("mode", ["plane_strain", "axisymmetric"])
+def test_conversion_only_on_sliding_surface(make_scene, mode):
+    """With the surface condition (§4), a cell past the conversion strain in the interior
+    stays FE; a cell with an edge on the wall converts; then its neighbours are on the
+    sliding surface (shared nodes with a converted cell), and the one across the quad's
+    diagonal, which had a single node on the wall, converts in turn: the surface moved in."""
+    scene = dataclasses.replace(make_scene(mode, n=N_QUADS, extent=EXTENT), walls=(FLOOR,))
+    sim = Simulation(scene, Settings(method="coupled", convert_anywhere=False))
+    fe, comm = sim.fe, sim.comm
+    xq = 0.5 * EXTENT[0] + 0.5 * DX  # centre of a quad column in the middle of the body
+    wall_cell = cells_in_box(fe, (xq - 0.5 * DX, 0.0), (xq + 0.5 * DX, 0.5 * DY))
+    across = cells_in_box(fe, (xq - 0.5 * DX, 0.5 * DY), (xq + 0.5 * DX, DY))
+    interior = cells_in_box(fe, (xq - 0.5 * DX, 5.0 * DY), (xq + 0.5 * DX, 6.0 * DY))
+    assert [global_sum(comm, int(m.sum())) for m in (wall_cell, across, interior)] == [1, 1, 2]
+    for mask in (wall_cell, across, interior):
+        fe.state.eps_p[mask] = PAST_CONVERSION
+
+    def on_surface():
+        return sliding_surface_cells(fe, sim._surface_nodes())
+
+    surf = on_surface()
+    assert global_sum(comm, int((surf & wall_cell).sum())) == 1
+    assert global_sum(comm, int((surf & (across | interior)).sum())) == 0
+
+    sim._convert()
+    assert sim.particles.n == 1
+    assert global_sum(comm, int((fe.active & wall_cell).sum())) == 0
+    assert global_sum(comm, int((fe.active & (across | interior)).sum())) == 3
+    # Every active cell sharing an edge (two nodes, matched by global id) with the converted
+    # cell is now on the sliding surface.
+    gids = np.concatenate(comm.allgather(fe.global_node[fe.cells[wall_cell]].ravel()))
+    edge_neighbour = fe.active & (np.isin(fe.global_node[fe.cells], gids).sum(axis=1) >= 2)
+    surf = on_surface()
+    assert global_sum(comm, int(edge_neighbour.sum())) >= 2
+    assert global_sum(comm, int((edge_neighbour & ~surf).sum())) == 0
+    assert global_sum(comm, int((surf & across).sum())) == 1
+
+    sim._convert()
+    assert sim.particles.n == 2
+    assert global_sum(comm, int((fe.active & across).sum())) == 0
+    assert global_sum(comm, int((fe.active & interior).sum())) == 2
+
+
+# -- 3. ghosts complete the particles' kernel sums (§5.1) -----------------------------------
+def correction_sums(P, mode, opt, ghosts):
+    """Collective-free. The correction matrix Aᵢ = Σⱼ Vⱼ (xⱼ − xᵢ) ⊗ ∇ᵢWᵢⱼ and the velocity
+    sums Gᵢ = Σⱼ Vⱼ (vⱼ − vᵢ) ⊗ ∇ᵢWᵢⱼ over real particles + ghosts, (n, 2, 2) each.
+
+    :class:`~fesph_fenicsx.sph.Rates` does not expose A, so this takes the pipeline of
+    :func:`compute_rates` (neighbour search, planar volumes, the NumPy pair sums)."""
+    search = NeighbourSearch(support=opt.support, skin=opt.skin)
+    xg = np.zeros((0, 2)) if ghosts is None else np.asarray(ghosts.x)
+    hg = np.zeros(0) if ghosts is None else np.asarray(ghosts.h)
+    vg = np.zeros((0, 2)) if ghosts is None else np.asarray(ghosts.v)
+    search.update(P.x, P.h, mode, xg, hg)
+    V = planar_volume(P.m, P.rho, P.x, mode, opt.r_min_factor * P.h)
+    Vg = (np.zeros(0) if ghosts is None else
+          planar_volume(np.asarray(ghosts.m), np.asarray(ghosts.rho), xg, mode,
+                        opt.r_min_factor * hg))
+    xe = search.extended(P.x, xg, "position")
+    he = search.extended(P.h, hg, "scalar")
+    Ve = search.extended(V, Vg, "scalar")
+    ve = search.extended(P.v, vg, "vector")
+    i, j, dx, hij = search.active_pairs(xe, he)
+    ne = xe.shape[0]
+    S = _pair_sums_numpy(i, j, P.n, dx, hij, opt.support, Ve, Ve, np.ones(ne), ve,
+                         np.zeros((ne, 3)), np.zeros(ne), 0.0, 0.0, opt.eps_visc, False)
+    return S.A, S.Gv
+
+
+@pytest.mark.parametrize("mode", ["plane_strain", "axisymmetric"])
+def test_ghosts_complete_correction_matrix(make_scene, mode):
+    """Particles of a 2 × 2-quad block converted inside the body: with the FE cells around
+    them as ghosts A ≈ I; with the particles alone A is far from I (a truncated support)."""
+    sim = Simulation(make_scene(mode, n=(12, 12), extent=(6e-3, 6e-3)),
+                     Settings(method="coupled", convert_anywhere=True))
+    fe = sim.fe
+    fe.v = smooth_velocity(fe.x)
+    block = cells_in_box(fe, (2.5e-3, 2.5e-3), (3.5e-3, 3.5e-3))  # 8 cells off the axis
+    fe.state.eps_p[block] = PAST_CONVERSION
+    sim._convert()
+    P = sim.particles
+    assert P.n == 8
+    sim._particle_rates()  # finds the ghosts of this state, as the step does
+    ghosts = sim._last_ghosts
+    assert ghosts is not None and len(ghosts) > 0
+    opt = sim.settings.sph
+    A_with, G_with = correction_sums(P, mode, opt, ghosts)
+    A_without, _ = correction_sums(P, mode, opt, None)
+    # The A computed here is the one compute_rates uses: its corrected gradient L = G A⁻¹
+    # agrees to round-off (sums of O(50) terms of size |∇v|; 1e-10 relative is loose).
+    rates = compute_rates(P, mode, opt, ghosts)
+    L = apply_correction(G_with, correction_inverse(A_with, opt.cond_tol)[0])
+    assert np.allclose(L, rates.L, rtol=1e-10, atol=1e-10 * np.abs(rates.L).max())
+    # Frobenius norms. A complete support of cells of 0.5 mm with h = 1.5 × cell size
+    # reproduces I to the kernel's discretisation error (seen 0.009); 0.1 leaves room for
+    # other meshes. Without ghosts each particle sees at most its 7 block-mates (seen ≥ 0.76).
+    err_with = np.linalg.norm(A_with - np.eye(2), axis=(1, 2))
+    err_without = np.linalg.norm(A_without - np.eye(2), axis=(1, 2))
+    assert err_with.max() < 0.1, err_with
+    assert err_without.min() > 0.3, err_without
+
+
+# -- 4. Taylor impact, coupled, 658 triangles -------------------------------------------------
+_RUNS: dict = {}
+
+
+def taylor_run(comm, method: str) -> dict:
+    """Collective. Run (once per method and communicator size) the Taylor impact of §7 at the
+    paper's resolution to rest; measures in mm, particles included in the outline."""
+    key = (method, comm.size)
+    if key not in _RUNS:
+        sim = Simulation(taylor_scene(comm, 1), Settings(method=method))
+        error = None
+        try:
+            sim.run()
+        except InstabilityError as err:  # reported by the tests, not raised at collection
+            error = str(err)
+        P = sim.particles
+        radius = float(sim.particle_radius().mean()) if P.n else 0.0
+        m = taylor_measures(gather_boundary_edges(sim.fe), 0.0, TAYLOR_L0, points=P.x,
+                            point_radius=radius)
+        fe = sim.fe
+        area = fe.area()[fe.active]
+        _RUNS[key] = {**{k: v * 1e3 for k, v in m.items()}, "error": error, "t": sim.t,
+                      "steps": sim.n, "energy_error": sim.energy_error(),
+                      "ke_fraction": sim.kinetic_energy() / sim.KE0, "particles": P.n,
+                      "active_cells": global_sum(comm, int(fe.active.sum())),
+                      "min_area": comm.allreduce(float(area.min(initial=np.inf)), op=MPI.MIN),
+                      "calls": dict(sim.timers.calls), "end_time": sim.settings.end_time}
+    return _RUNS[key]
+
+
+def test_taylor_coupled_paper_resolution():
+    """The coupled Taylor bar (658 triangles) runs to rest with the FE region intact.
+
+    L within 7.5 % of the paper's 19.8 mm (an independent calculation of this model gives
+    ≈ 18.9 mm, ALGORITHM.md §7) and within 3 % of this project's FE run of the same scene
+    (the conversion should change the outline only near the foot). D in [10.8, 15.1] mm and
+    W in [7.6, 9.5] mm: the paper's coupled 12.0 / 8.4 and the experiment's 13.7 / 8.6 mm,
+    widened by 10 % (the scatter of D and W with the triangulation and the foot measure)."""
+    comm = MPI.COMM_WORLD
+    r = taylor_run(comm, "coupled")
+    fe = taylor_run(comm, "fe")
+    assert r["error"] is None, r["error"]
+    assert r["t"] < r["end_time"] and r["ke_fraction"] < 0.01, r  # came to rest
+    assert abs(r["L"] / 19.8 - 1) < 0.075, r
+    assert abs(r["L"] / fe["L"] - 1) < 0.03, (r, fe)
+    assert 10.8 <= r["D"] <= 15.1, r
+    assert 7.6 <= r["W"] <= 9.5, r
+    assert r["energy_error"] < 0.02, r
+    assert r["particles"] > 0 and r["active_cells"] > 0, r
+    assert r["min_area"] > 0.0, r
+
+
+def test_taylor_coupled_parallel_equals_serial():
+    """Under mpirun the distributed coupled run equals a serial run of the same scene (each
+    rank repeats it on COMM_SELF): L, D, W within 1 % and the particle count within 10 %.
+    Conversion is a threshold on ε̄ᵖ, so round-off in the summation order can flip a cell's
+    conversion by a step or two; the outline then moves by much less than a cell."""
+    comm = MPI.COMM_WORLD
+    if comm.size == 1:
+        pytest.skip("needs mpirun -n 2 (the suite runs again under mpirun)")
+    par = taylor_run(comm, "coupled")
+    ser = taylor_run(MPI.COMM_SELF, "coupled")
+    assert par["error"] is None and ser["error"] is None, (par["error"], ser["error"])
+    for k in ("L", "D", "W"):
+        assert math.isclose(par[k], ser[k], rel_tol=0.01), (k, par, ser)
+    assert math.isclose(par["particles"], ser["particles"], rel_tol=0.10), (par, ser)
+
+
+# -- 6. a scene pays only for what it uses ---------------------------------------------------
+PARTICLE_STAGES = ("sph_rates", "neighbours", "ghosts", "slide_lines")
+
+
+def test_fe_run_has_no_particle_stages():
+    """An FE-only run never enters a particle or coupling stage."""
+    calls = taylor_run(MPI.COMM_WORLD, "fe")["calls"]
+    assert {k: calls[k] for k in (*PARTICLE_STAGES, "conversion") if calls.get(k)} == {}
+
+
+def test_coupled_run_before_conversion_has_no_particle_stages():
+    """A coupled run before its first conversion (the first steps of the impact) has no
+    neighbour search, ghosts or slide lines. The conversion check itself runs once a step
+    (a mask of the cells past ε_conv and one allreduce, no search)."""
+    sim = Simulation(taylor_scene(MPI.COMM_WORLD, 1), Settings(method="coupled"))
+    steps = 5
+    for _ in range(steps):
+        sim.step()
+    assert sim.particles.n == 0 and sim.conversions == 0
+    calls = sim.timers.calls
+    assert {k: calls[k] for k in PARTICLE_STAGES if calls.get(k)} == {}
+    assert calls.get("conversion", 0) <= steps
+
+
+# -- 7. bad input -------------------------------------------------------------------------------
+@pytest.mark.parametrize("value", [0.0, -0.5, math.nan], ids=["zero", "negative", "nan"])
+def test_conversion_strain_must_be_positive(value):
+    with pytest.raises(ValueError, match="'conversion_strain'"):
+        TAYLOR_STEEL.replace(conversion_strain=value)
+
+
+def test_coupled_needs_a_convertible_material(make_scene):
+    scene = make_scene("plane_strain",
+                       material=TAYLOR_STEEL.replace(conversion_strain=math.inf))
+    with pytest.raises(ValueError, match="conversion_strain = inf"):
+        Simulation(scene, Settings(method="coupled"))
+
+
+def test_conversion_negative_node_mass_stops_the_run(make_scene):
+    """The solver's guard: a conversion that leaves a node with negative mass stops the run
+    at the next step with the node named. Negative mass cannot come from valid cell shares,
+    so the fault is injected (one active neighbour's shares made negative). The slide line's
+    own zero/negative-mass guard is tested in tests/test_interface.py::test_zero_mass_guard.
+    """
+    sim = Simulation(make_scene("plane_strain", n=N_QUADS, extent=EXTENT),
+                     Settings(method="coupled", convert_anywhere=True))
+    fe = sim.fe
+    fe.state.eps_p[cells_in_box(fe, (0.0, 0.0), (DX, DY))] = PAST_CONVERSION
+    fe.node_share[cells_in_box(fe, (DX, 0.0), (2.0 * DX, DY))] *= -10.0
+    sim._convert()
+    with pytest.raises(InstabilityError, match="negative mass"):
+        sim.step()
