@@ -593,41 +593,27 @@ def gather_cells_near(fe, points: Array, radius: float) -> Array:
     return np.concatenate(fe.comm.allgather(tri))
 
 
-def ghost_reaction(fe, particles, ghosts, force_on_particles: Array, support: float) -> Array:
+def ghost_reaction(fe, ghosts, ghost_force: Array) -> Array:
     """Local nodal forces (N, (n_nodes, 2)) that return the ghosts' push on the particles to
     the FE cells, so the FE–particle interaction through the SPH sums conserves momentum.
 
-    ``force_on_particles`` (n, 2) is the part of each particle's force that came from ghost
-    cells, m_i (a_i with ghosts − a_i without). It is shared among the ghosts in the
-    particle's support in proportion to the kernel weights W_ij (Σ_j share = 1, so the sum
-    of the reactions is exactly −Σ_i F_i), and each ghost's share goes to its cell's three
-    nodes in proportion to their mass shares. Only this rank's ghost cells are applied.
+    ``ghost_force`` (n_ghosts, 2) is :attr:`sph.Rates.ghost_force`: minus the pair forces
+    each ghost put on the particles. Each ghost's force goes to its cell's three nodes in
+    proportion to their mass shares; only this rank's ghost cells are applied (ghosts are
+    replicated, their ids carry the owning rank).
     """
-    from .sph import kernel_W
-
     out = np.zeros((fe.n_nodes, 2))
-    P = particles
-    if ghosts is None or P.n == 0:
+    if ghosts is None or len(ghosts) == 0:
         return out
-    hg = np.asarray(ghosts.h)
-    R = support * 0.5 * (float(P.h.max()) + float(hg.max()))
-    pairs = cKDTree(P.x).sparse_distance_matrix(cKDTree(ghosts.x), R, output_type="ndarray")
-    i, j = pairs["i"].astype(np.int64), pairs["j"].astype(np.int64)
-    if i.size == 0:
-        return out
-    w = kernel_W(pairs["v"], 0.5 * (P.h[i] + hg[j]))
-    tot = np.bincount(i, weights=w, minlength=P.n)
-    ok = tot[i] > 0.0
-    i, j, w = i[ok], j[ok], w[ok] / tot[i[ok]]
-    react = -force_on_particles[i] * w[:, None]
-    rank_of = np.asarray(ghosts.ids) >> 40
-    mine = rank_of[j] == fe.comm.rank
-    cells = (np.asarray(ghosts.ids)[j[mine]] & ((1 << 40) - 1)).astype(np.int64)
+    ids = np.asarray(ghosts.ids)
+    mine = (ids >> 40) == fe.comm.rank
+    cells = (ids[mine] & ((1 << 40) - 1)).astype(np.int64)
     frac = fe.node_share[cells] / fe.cell_mass[cells, None]
     nodes = fe.cells[cells]
+    f = ghost_force[mine]
     for a in range(3):
         for comp in range(2):
-            out[:, comp] += np.bincount(nodes[:, a], weights=react[mine, comp] * frac[:, a],
+            out[:, comp] += np.bincount(nodes[:, a], weights=f[:, comp] * frac[:, a],
                                         minlength=fe.n_nodes)
     return out
 

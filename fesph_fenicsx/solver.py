@@ -343,7 +343,7 @@ class Simulation:
             self._ppar = PointParameters.gather(self.materials, P.mat)
         return self._ppar
 
-    def _particle_rates(self, for_momentum: bool = False, ghosts: bool = True):
+    def _particle_rates(self, for_momentum: bool = False):
         """SPH rates of the particles at their current state (ALGORITHM.md §3.2).
 
         In the coupled method FE cells near the particles join the sums as ghosts (§5.1) for
@@ -353,7 +353,7 @@ class Simulation:
         with self.timers("sph_rates"):
             P.c = constitutive.bulk_sound_speed(P.rho, P.p, self._particle_par())
             gs = None
-            use_ghosts = ghosts and self._coupled and self._fe_on and (
+            use_ghosts = self._coupled and self._fe_on and (
                 not for_momentum or self.settings.ghost_momentum)
             if use_ghosts:
                 with self.timers("ghosts"):
@@ -367,7 +367,6 @@ class Simulation:
             self._last_ghosts = gs
             search = self.search if gs is not None or not self._coupled else self.search_plain
             if self.settings.wall_mirrors and self.walls:
-                P.c = P.c  # sound speed is set above; mirrors copy it
                 gs = concat_ghosts(gs, wall_mirror_ghosts(P, self.walls,
                                                           self.settings.sph.support))
             rates = compute_rates(P, self.mode, self.settings.sph, gs, search)
@@ -447,11 +446,8 @@ class Simulation:
             self._de_at_n = rates.de_dt  # the energy rate that pairs with aⁿ (at xⁿ, σⁿ)
             gs = self._last_ghosts
             if gs is not None and self.settings.ghost_momentum:
-                plain = self._particle_rates(for_momentum=True, ghosts=False)
-                F = self.particles.m[:, None] * (rates.dv_dt - plain.dv_dt)
                 with self.timers("ghosts"):
-                    external = ghost_reaction(self.fe, self.particles, gs, F,
-                                              self.settings.sph.support)
+                    external = ghost_reaction(self.fe, gs, rates.ghost_force[:len(gs)])
         if self._fe_on:
             with self.timers("force"):
                 self.fe.set_geometry()

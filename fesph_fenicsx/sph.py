@@ -582,6 +582,7 @@ class _PairSums:
     Fv: Array  # (n, 2) −Σⱼ m′ⱼ Πᵢⱼ ∇ᵢWᵢⱼ, m/s²
     es: Array  # (n,) −½ Σⱼ m′ⱼ vᵢⱼ·(σᵢ/ρᵢ² + σⱼ/ρⱼ²)·∇ᵢWᵢⱼ, W/kg
     ev: Array  # (n,) ½ Σⱼ m′ⱼ Πᵢⱼ vᵢⱼ·∇ᵢWᵢⱼ ≥ 0, W/kg
+    Fr: Array | None = None  # (ne, 2) reaction on non-real points (ghosts), N
 
 
 def _w_shape(q: Array) -> Array:
@@ -610,7 +611,8 @@ def artificial_stress(s3: Array, rho: Array, eps: float) -> Array:
 def _pair_sums_numpy(i: IntArray, j: IntArray, n: int, dx: Array, hij: Array, kappa: float,
                      Ve: Array, mpe: Array, rhoe: Array, ve: Array, se: Array, ce: Array,
                      alpha: float, beta: float, eps: float, corrected: bool,
-                     art: Array | None = None, wq0: float = 0.0) -> _PairSums:
+                     art: Array | None = None, wq0: float = 0.0,
+                     mring: Array | None = None, first_ghost: int = 0) -> _PairSums:
     """Pair sums by vectorised pair arrays and ``np.bincount`` scatter-adds.
 
     For a pair (i, j), xᵢⱼ = xᵢ − xⱼ, vᵢⱼ = vᵢ − vⱼ, g = ∇ᵢWᵢⱼ(xᵢⱼ, κh_ij/2) = −∇ⱼWⱼᵢ:
@@ -666,11 +668,21 @@ def _pair_sums_numpy(i: IntArray, j: IntArray, n: int, dx: Array, hij: Array, ka
     mi, mj = mpe[i], mpe[j]
     Fs = np.stack([scatter(mj * Tg[:, a], -mi * Tg[:, a]) for a in range(2)], axis=1)
     Fv = np.stack([scatter(-mj * Pi * g[:, a], mi * Pi * g[:, a]) for a in range(2)], axis=1)
-    w = -0.5 * np.einsum("ki,ki->k", vij, Tg)
-    es = scatter(mj * w, mi * w)
-    w = 0.5 * Pi * np.einsum("ki,ki->k", vij, g)
-    ev = scatter(mj * w, mi * w)
-    return _PairSums(A=A, Gv=Gv, Gs=Gs, Fs=Fs, Fv=Fv, es=es, ev=ev)
+    w_es = -0.5 * np.einsum("ki,ki->k", vij, Tg)
+    es = scatter(mj * w_es, mi * w_es)
+    w_ev = 0.5 * Pi * np.einsum("ki,ki->k", vij, g)
+    ev = scatter(mj * w_ev, mi * w_ev)
+    Fr = np.zeros((ne, 2))
+    if mring is not None:
+        # The force the real particle i feels from a ghost j, returned to j; the particle
+        # takes the whole pair work (the ghost's cell has its own energy equation).
+        far = j >= max(first_ghost, n)
+        f = mj[far, None] * (Tg[far] - Pi[far, None] * g[far]) * mring[i[far], None]
+        for a in range(2):
+            Fr[:, a] = -np.bincount(j[far], weights=f[:, a], minlength=ne)
+        es += np.bincount(i[far], weights=(mj * w_es)[far], minlength=ne)[:n]
+        ev += np.bincount(i[far], weights=(mj * w_ev)[far], minlength=ne)[:n]
+    return _PairSums(A=A, Gv=Gv, Gs=Gs, Fs=Fs, Fv=Fv, es=es, ev=ev, Fr=Fr)
 
 
 try:  # Numba is optional: the NumPy backend gives the same numbers.
@@ -678,7 +690,8 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
 
     @_nb.njit(cache=True, fastmath=False)
     def _pair_loop(i, j, n, dx, hij, kappa, Ve, mpe, rhoe, ve, se, ce, alpha, beta, eps,
-                   corrected, art, wq0, A, Gv, Gs, Fs, Fv, es, ev):  # pragma: no cover
+                   corrected, art, wq0, mring, first_ghost, A, Gv, Gs, Fs, Fv, es, ev,
+                   Fr):  # pragma: no cover
         norm = 10.0 / (7.0 * np.pi)
         for k in range(i.shape[0]):
             a = i[k]
@@ -771,6 +784,13 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
                 Fv[b, 1] += ma * Pi * g1
                 es[b] += ma * wE
                 ev[b] += ma * wV
+            elif mring.shape[0] > 0 and b >= first_ghost:
+                Fr[b, 0] -= mring[a] * mb * (t0 - Pi * g0)
+                Fr[b, 1] -= mring[a] * mb * (t1 - Pi * g1)
+                # The ghost's cell keeps its own energy equation: the particle takes the
+                # whole pair work, so the pair's force and reaction do no unbooked work.
+                es[a] += mb * wE
+                ev[a] += mb * wV
 
     HAVE_NUMBA = True
 except ImportError:  # pragma: no cover
@@ -780,19 +800,22 @@ except ImportError:  # pragma: no cover
 def _pair_sums_numba(i: IntArray, j: IntArray, n: int, dx: Array, hij: Array, kappa: float,
                      Ve: Array, mpe: Array, rhoe: Array, ve: Array, se: Array, ce: Array,
                      alpha: float, beta: float, eps: float, corrected: bool,
-                     art: Array | None = None, wq0: float = 0.0) -> _PairSums:
+                     art: Array | None = None, wq0: float = 0.0,
+                     mring: Array | None = None, first_ghost: int = 0) -> _PairSums:
     """Same sums as :func:`_pair_sums_numpy`, one compiled sequential loop over pairs."""
     if not HAVE_NUMBA:
         return _pair_sums_numpy(i, j, n, dx, hij, kappa, Ve, mpe, rhoe, ve, se, ce,
-                                alpha, beta, eps, corrected, art, wq0)
+                                alpha, beta, eps, corrected, art, wq0, mring, first_ghost)
     if art is None:
         art, wq0 = np.zeros((1, 3)), 0.0
     out = _PairSums(A=np.zeros((n, 2, 2)), Gv=np.zeros((n, 2, 2)), Gs=np.zeros((n, 3, 2)),
-                    Fs=np.zeros((n, 2)), Fv=np.zeros((n, 2)), es=np.zeros(n), ev=np.zeros(n))
+                    Fs=np.zeros((n, 2)), Fv=np.zeros((n, 2)), es=np.zeros(n), ev=np.zeros(n),
+                    Fr=np.zeros((Ve.shape[0], 2)))
     _pair_loop(i, j, n, np.ascontiguousarray(dx), hij, float(kappa), Ve, mpe, rhoe,
                np.ascontiguousarray(ve), np.ascontiguousarray(se), ce, float(alpha),
                float(beta), float(eps), bool(corrected), np.ascontiguousarray(art), float(wq0),
-               out.A, out.Gv, out.Gs, out.Fs, out.Fv, out.es, out.ev)
+               np.zeros(0) if mring is None else np.ascontiguousarray(mring), int(first_ghost),
+               out.A, out.Gv, out.Gs, out.Fs, out.Fv, out.es, out.ev, out.Fr)
     return out
 
 
@@ -860,6 +883,9 @@ class Rates:
         fallback: (n,) bool, particles whose A was singular (uncorrected sum used).
         n_pairs: active pairs (|xᵢⱼ| < κh_ij). n_candidates: pairs in the Verlet list.
         n_mirrors, n_ghosts: extended points. rebuilt: whether the list was rebuilt.
+        ghost_force: (n_ghosts, 2) force on each ghost, N: minus the sum of the pair forces
+            its pairs put on the real particles (mirrored ghosts folded back), so returning
+            it to the FE cells conserves linear momentum exactly.
         timings: seconds per stage: "neighbours" (update + distance filter), "extend"
             (extended arrays), "pair_sums", "finish" (A⁻¹, D, W, momentum), "total".
     """
@@ -878,6 +904,7 @@ class Rates:
     n_ghosts: int = 0
     rebuilt: bool = False
     timings: dict[str, float] = field(default_factory=dict)
+    ghost_force: Array | None = None
 
 
 def _in_plane(sig: Array) -> Array:
@@ -966,7 +993,8 @@ def compute_rates(particles: ParticleSet, mode: GeometryMode,
         art = artificial_stress(se, rhoe, opt.artificial_stress)  # mirrors: R_rz flips with σ_rz
         wq0 = float(_w_shape(np.array([opt.art_q0]))[0])
     S = sums_fn(i, j, n, dx, hij, opt.support, Ve, mpe, rhoe, ve, se, ce, opt.alpha,
-                opt.beta, opt.eps_visc, corrected, art, wq0)
+                opt.beta, opt.eps_visc, corrected, art, wq0,
+                particles.m if ng else None, n + search.mirror_real.shape[0])
     t4 = time.perf_counter()
     # corrected velocity gradient, D, W
     A_inv, bad = correction_inverse(S.A, opt.cond_tol)
@@ -1002,6 +1030,14 @@ def compute_rates(particles: ParticleSet, mode: GeometryMode,
     t5 = time.perf_counter()
     timings = {"neighbours": (t1 - t0) + (t3 - t2), "extend": t2 - t1, "pair_sums": t4 - t3,
                "finish": t5 - t4, "total": t5 - t0}
+    ghost_force = np.zeros((ng, 2))
+    if ng and S.Fr is not None:
+        ghost_force = S.Fr[n + nmr:n + nmr + ng].copy()
+        if nmg:  # a mirrored ghost's reaction goes to its ghost, reflected back
+            fm = S.Fr[n + nmr + ng:].copy()
+            fm[:, 0] *= -1.0
+            np.add.at(ghost_force, search.mirror_ghost, fm)
     return Rates(D=D, W=Wsp, L=L, drho_dt=drho, dv_dt=dv, de_dt=de, de_visc_dt=S.ev,
+                 ghost_force=ghost_force,
                  fallback=bad, n_pairs=int(i.shape[0]), n_candidates=search.n_candidates,
                  n_mirrors=nmr + nmg, n_ghosts=ng, rebuilt=rebuilt, timings=timings)

@@ -246,9 +246,34 @@ def test_ghosts_give_but_do_not_receive(mode):
                           c=ps.c[gi], sdev=ps.sdev[gi], p=ps.p[gi], q=ps.q[gi], ids=gi)
     part = sph.compute_rates(sub, mode, ghosts=ghosts)
     assert part.n_ghosts == gi.size
-    for name in ("D", "dv_dt", "de_dt"):
+    for name in ("D", "dv_dt"):
         u, w = getattr(full, name)[sl], getattr(part, name)
         np.testing.assert_allclose(w, u, atol=1.0e-11 * np.abs(u).max(), err_msg=name)
+
+
+def test_ghost_reaction_conserves_momentum_and_energy():
+    """Plane strain: with the ghosts' reaction (Rates.ghost_force) applied to the ghosts,
+    the pair forces conserve momentum, and the particles take the whole work of the pairs
+    they form with ghosts, so Σ m(v·a + de/dt) + Σ F_g·v_g = 0 — both to round-off
+    (a few ulp of the sum of the absolute terms)."""
+    mode = "plane_strain"
+    ps = make_block(mode, seed=7, random_state=True)
+    real = ps.x[:, 1] < 5 * DX
+    sl, gi = np.flatnonzero(real), np.flatnonzero(~real)
+    sub = sph.ParticleSet()
+    sub.append(m=ps.m[sl], rho=ps.rho[sl], rho0=ps.rho0[sl], x=ps.x[sl], v=ps.v[sl],
+               h=ps.h[sl], h0=ps.h0[sl], sdev=ps.sdev[sl], p=ps.p[sl], q=ps.q[sl], c=ps.c[sl])
+    ghosts = sph.GhostSet(x=ps.x[gi], v=ps.v[gi], m=ps.m[gi], rho=ps.rho[gi], h=ps.h[gi],
+                          c=ps.c[gi], sdev=ps.sdev[gi], p=ps.p[gi], q=ps.q[gi], ids=gi)
+    for backend in ("numpy", "numba"):
+        r = sph.compute_rates(sub, mode, sph.SPHOptions(backend=backend), ghosts=ghosts)
+        f_p = sub.m[:, None] * r.dv_dt
+        mom = f_p.sum(axis=0) + r.ghost_force.sum(axis=0)
+        assert np.abs(mom).max() < 1e-12 * np.abs(f_p).sum(), (backend, mom)
+        power = (np.einsum("ni,ni->n", f_p, sub.v) + sub.m * r.de_dt).sum() + np.einsum(
+            "ni,ni->", r.ghost_force, np.asarray(ghosts.v))
+        scale = np.abs(np.einsum("ni,ni->n", f_p, sub.v)).sum()
+        assert abs(power) < 1e-11 * scale, (backend, power, scale)
 
 
 # ------------------------------------------------------------------------------ singular A
