@@ -300,7 +300,8 @@ def triangle_scene(comm):
 @pytest.mark.parametrize(("scene", "lattice", "words"), [
     ("taylor", {0: (0, 5)}, ("lattice", "(0, 5)")),
     ("taylor", {3: (10, 63)}, ("lattice", "body 3")),
-    ("triangle", {0: (1, 1), 1: (8, 8)}, ("lattice", "1 x 1", "body 0")),
+    ("taylor", {0: (1, 63)}, ("lattice", "(1, 63)", "body 0")),  # below 2 per direction
+    ("triangle", {0: (3, 3), 1: (8, 8)}, ("lattice", "3 x 3", "body 0")),  # does not fit
 ])
 def test_bad_lattice(scene, lattice, words):
     """A lattice with no particles along a side, for a body that does not exist, or that
