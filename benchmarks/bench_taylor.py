@@ -3,8 +3,8 @@
 Writes ``benchmarks/results_taylor.md`` (and ``.json``): wall time, steps, cost per
 cell-step (or particle-step), per-stage seconds; medians of ``--repeat`` runs in one process.
 
-    python3 benchmarks/bench_taylor.py                      # FE at resolutions 1, 2, 4
-    python3 benchmarks/bench_taylor.py --methods fe sph --repeat 5
+    python3 benchmarks/bench_taylor.py        # fe 1, 2, 4; sph 1, 2; coupled 1, 2
+    python3 benchmarks/bench_taylor.py --plan fe:1 coupled:1 --repeat 5
     (method sph uses the paper's lattice, 10 x 63 particles per resolution step)
 """
 
@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import statistics
 import time
@@ -51,8 +52,8 @@ def one_run(comm, method: str, resolution: int, end_time: float | None) -> dict:
 
 def main() -> None:
     p = argparse.ArgumentParser()
-    p.add_argument("--methods", nargs="+", default=["fe"])
-    p.add_argument("--resolutions", nargs="+", type=int, default=[1, 2, 4])
+    p.add_argument("--plan", nargs="+", default=["fe:1,2,4", "sph:1,2", "coupled:1,2"],
+                   help="method:resolutions, e.g. fe:1,2,4")
     p.add_argument("--repeat", type=int, default=3)
     p.add_argument("--full-to", type=int, default=1,
                    help="resolutions up to this run to rest; finer ones run --short-time")
@@ -61,8 +62,9 @@ def main() -> None:
     args = p.parse_args()
     comm = MPI.COMM_WORLD
     rows = []
-    for method in args.methods:
-        for res in args.resolutions:
+    plan = [(m, [int(r) for r in rs.split(",")]) for m, rs in (x.split(":") for x in args.plan)]
+    for method, resolutions in plan:
+        for res in resolutions:
             end = None if res <= args.full_to else args.short_time
             runs = [one_run(comm, method, res, end) for _ in range(args.repeat)]
             med = {k: statistics.median(r[k] for r in runs)
@@ -78,12 +80,14 @@ def main() -> None:
         return
     meta = {"machine": platform.node(), "processor": platform.processor(),
             "python": platform.python_version(), "ranks": comm.size,
-            "date": time.strftime("%Y-%m-%d %H:%M")}
+            "date": time.strftime("%Y-%m-%d %H:%M"),
+            "load_average_at_end": [round(x, 2) for x in os.getloadavg()]}
     args.out.with_suffix(".json").write_text(json.dumps({"meta": meta, "rows": rows},
                                                         indent=2))
     stage_names = sorted({s for r in rows for s in r["stages"]})
     lines = [f"# Taylor impact benchmark ({meta['date']}, {comm.size} rank(s), "
-             f"{meta['processor'] or 'cpu'}, Python {meta['python']})", "",
+             f"{meta['processor'] or 'cpu'}, Python {meta['python']}, load average at end "
+             f"{meta['load_average_at_end']})", "",
              "Medians of the runs in one process. `to rest` runs stop at KE < 1 % of the "
              "initial value; the others run to a fixed short time to measure the cost.", "",
              "| method | res | points | to rest | steps | wall s | setup s | µs/point-step "
@@ -93,7 +97,9 @@ def main() -> None:
                      f"{'yes' if r['to_rest'] else 'no'} | {r['steps']} | {r['wall_s']:.2f} | "
                      f"{r['setup_s']:.2f} | {r['us_per_point_step']:.3f} | {r['L_mm']:.2f} | "
                      f"{r['D_mm']:.2f} | {r['W_mm']:.2f} | {r['energy_error']:.1e} |")
-    lines += ["", "Per-stage seconds (medians):", "",
+    lines += ["", "Per-stage seconds (medians). `neighbours` is a part of `sph_rates` (the "
+              "neighbour-list upkeep inside each rate evaluation), and so is the `ghosts` time "
+              "of the rate calls; `setup` is the simulation's construction.", "",
               "| method | res | " + " | ".join(stage_names) + " |",
               "|" + "---|" * (2 + len(stage_names))]
     for r in rows:

@@ -46,22 +46,22 @@ def _adjacency_rows(adj, width: int) -> npt.NDArray[np.int32]:
     return adj.array.reshape(-1, width)
 
 
+def _rows(adj, default_width: int) -> npt.NDArray[np.int32]:
+    """An adjacency list of fixed width (0.5: AdjacencyList; 0.9: already an array)."""
+    if isinstance(adj, np.ndarray):
+        return adj
+    width = adj.links(0).shape[0] if adj.num_nodes else default_width
+    return adj.array.reshape(-1, width)
+
+
 def cell_dofs(V) -> npt.NDArray[np.int32]:
     """The (block) dofs of every local cell, shape (num_cells, dofs per cell)."""
-    lst = V.dofmap.list
-    if isinstance(lst, np.ndarray):
-        return lst
-    width = lst.links(0).shape[0] if lst.num_nodes else 1
-    return lst.array.reshape(-1, width)
+    return _rows(V.dofmap.list, 1)
 
 
 def geometry_dofs(msh) -> npt.NDArray[np.int32]:
     """Geometry node indices of every local cell, shape (num_cells, nodes per cell)."""
-    dm = msh.geometry.dofmap
-    if isinstance(dm, np.ndarray):
-        return dm
-    width = dm.links(0).shape[0] if dm.num_nodes else 3
-    return dm.array.reshape(-1, width)
+    return _rows(msh.geometry.dofmap, 3)
 
 
 def cell_vertices(msh) -> npt.NDArray[np.int32]:

@@ -71,11 +71,16 @@ class PointState:
 
     def cauchy(self, with_q: bool = True) -> Array:
         """σ = −(p + q) I + s, shape (n, 3, 3)."""
-        sig = self.sdev.copy()
-        ptot = self.p + self.q if with_q else self.p
-        for a in range(3):
-            sig[:, a, a] -= ptot
-        return sig
+        return cauchy_stress(self.sdev, self.p, self.q if with_q else None)
+
+
+def cauchy_stress(sdev: Array, p: Array, q: Array | None = None) -> Array:
+    """σ = −(p + q) I + s, (n, 3, 3), Pa (q = None: without artificial viscosity)."""
+    sig = np.array(sdev, dtype=np.float64, copy=True)
+    ptot = np.asarray(p) if q is None else np.asarray(p) + np.asarray(q)
+    for a in range(3):
+        sig[:, a, a] -= ptot
+    return sig
 
 
 def cold_pressure(eta: Array, rho0: Array, c0: Array, s: Array, gamma0: Array

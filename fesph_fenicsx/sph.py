@@ -53,7 +53,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.spatial import cKDTree
 
-from .constitutive import PointState
+from .constitutive import PointState, cauchy_stress
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -289,11 +289,7 @@ class ParticleSet:
 
     def cauchy(self, with_q: bool = True) -> Array:
         """σ = −(p + q) I + s, (n, 3, 3), Pa."""
-        sig = self.sdev.copy()
-        ptot = self.p + self.q if with_q else self.p
-        for a in range(3):
-            sig[:, a, a] -= ptot
-        return sig
+        return cauchy_stress(self.sdev, self.p, self.q if with_q else None)
 
     def planar_volume(self, mode: GeometryMode, r_min: Array | float = 0.0) -> Array:
         """Planar volume used in the 2D sums, m² (:func:`planar_volume`)."""
@@ -354,10 +350,7 @@ class GhostSet:
         return int(np.shape(self.x)[0])
 
     def cauchy(self) -> Array:
-        sig = np.array(self.sdev, dtype=np.float64, copy=True)
-        for a in range(3):
-            sig[:, a, a] -= self.p + self.q
-        return sig
+        return cauchy_stress(self.sdev, self.p, self.q)
 
 
 def planar_volume(m: Array, rho: Array, x: Array, mode: GeometryMode,
