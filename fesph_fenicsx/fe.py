@@ -197,6 +197,7 @@ class FESolid:
         self.mass = np.zeros(self.n_nodes)
         self.update_mass()
         self.fixed = self._constraint_mask(scene)
+        self.fixed_flat = np.flatnonzero(self.fixed.ravel())  # into v.ravel()
         self.v[self.fixed] = 0.0
 
         # Internal force from a compiled UFL form, one-point (centroid) quadrature.
@@ -291,6 +292,9 @@ class FESolid:
         self._node_has_cell_local = has_cell
         self.mass[~has_cell & (self.mass < 1e-12 * max(1e-300, self.mass.max(initial=0)))] = 0.0
         self.node_active = self.mass > 0.0
+        # 1/m, and 0 for nodes outside the FE system (they are frozen).
+        self.inv_mass = np.where(self.node_active, 1.0 / np.where(self.node_active, self.mass,
+                                                                  1.0), 0.0)
 
     def _constraint_mask(self, scene: Scene) -> npt.NDArray[np.bool_]:
         """(n_nodes, 2) mask of velocity components held at zero."""

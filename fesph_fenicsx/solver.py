@@ -457,15 +457,14 @@ class Simulation:
         """v^{n+½} = v^{n−½} + Δt̄ M⁻¹(−f_int), constraints, walls, x^{n+1} (kept aside)."""
         fe = self.fe
         with self.timers("velocity"):
-            act = fe.node_active
             v_old = fe.v
-            v = v_old.copy()
-            v[act] -= dt_avg * self.f[act] / fe.mass[act, None]
-            v[fe.fixed] = 0.0
-            # Nodes that left the FE system (no active cell) stay where they are, so the
-            # deactivated cells around them never collapse (a zero-area cell would give the
-            # assembly a singular Jacobian even with zero stress).
-            v[~act] = 0.0
+            v = v_old - (dt_avg * fe.inv_mass)[:, None] * self.f
+            v.reshape(-1)[fe.fixed_flat] = 0.0
+            # Nodes that left the FE system (no active cell, inv_mass 0) stay where they
+            # are, so the deactivated cells around them never collapse (a zero-area cell
+            # would give the assembly a singular Jacobian even with zero stress).
+            if not fe.node_active.all():
+                v[~fe.node_active] = 0.0
         with self.timers("contact"):
             self.booked["contact"] += self._wall_constraint(fe.x, v_old, v, fe.mass, dt,
                                                             n_owned=fe.n_owned_nodes)
@@ -674,7 +673,7 @@ class Simulation:
             if gone.size:
                 self._erode(gone)
                 changed = gone.size
-        if self.comm.allreduce(changed):
+        if self.settings.erode and self.comm.allreduce(changed):
             with self.timers("mass"):
                 fe.update_mass()
         bad = np.flatnonzero(fe.active & (ratio <= 0.0))
