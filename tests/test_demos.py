@@ -20,6 +20,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from mpi4py import MPI
 
@@ -189,3 +190,38 @@ def test_demo_in_process_unwritable_out(tmp_path):
     with pytest.raises(OSError, match="not writable") as err:
         _load_demo().main([*SHORT, "--out", str(out)])
     assert str(out) in str(err.value)
+
+
+def test_compare_demo(tmp_path):
+    """demos/demo_taylor_compare.py (fe / sph / coupled side by side, paper Figs. 7–8), run
+    in-process on every rank at 3 µs: one panel per method in the PNG — the FE colour in the
+    fe and coupled panels, the particle colour in the sph and coupled panels — and a
+    compare.json with each method's measures (sph: the paper's 630 particles)."""
+    import matplotlib.image
+
+    from fesph_fenicsx.output import FE_COLORS, PARTICLE_COLORS
+
+    comm = MPI.COMM_WORLD
+    out = Path(comm.bcast(str(tmp_path), root=0))
+    path = ROOT / "demos" / "demo_taylor_compare.py"
+    spec = importlib.util.spec_from_file_location("demo_taylor_compare", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    table = module.main(["--time", "3e-6", "--out", str(out)])
+    if comm.rank != 0:
+        return
+    assert set(table) == {"fe", "sph", "coupled"}
+    assert table["fe"]["n_particles"] == 0 and table["sph"]["n_particles"] == 630
+    assert json.loads((out / "compare.json").read_text()) == table
+    for m in table.values():  # 3 µs in, every method has shortened the bar a little
+        assert 20.0 < m["L_mm"] < L0_MM
+    img = matplotlib.image.imread(out / "comparison_3us.png")[:, :, :3]
+    thirds = np.array_split(img, 3, axis=1)
+
+    def has(panel, color):
+        rgb = np.array([int(color[k:k + 2], 16) / 255 for k in (1, 3, 5)])
+        return bool((np.abs(panel - rgb).max(axis=2) < 0.02).any())
+
+    assert has(thirds[0], FE_COLORS[0]) and not has(thirds[0], PARTICLE_COLORS[0])
+    assert has(thirds[1], PARTICLE_COLORS[0]) and not has(thirds[1], FE_COLORS[0])
+    assert has(thirds[2], FE_COLORS[0])
