@@ -560,7 +560,8 @@ def fe_ghosts(fe, particles, h_factor: float, support: float, nu: float, bulk_so
             xc = fe.x[fe.cells[act]].mean(axis=1)
             h_c = h_factor * np.sqrt(fe.area0[act]) * (
                 fe.par.rho0[act] / fe.state.rho[act]) ** (1.0 / nu)
-            reach = support * 0.5 * (float(P.h.max()) + h_c.max())
+            # With a 10 % skin: the cells are reused for the next step's first rate call.
+            reach = 1.1 * support * 0.5 * (float(P.h.max()) + h_c.max())
             d, _ = cKDTree(P.x).query(xc, distance_upper_bound=reach)
             cells = act[np.isfinite(d)]
     c = cells[fe.active[cells]]
@@ -598,9 +599,10 @@ def ghost_reaction(fe, ghosts, ghost_force: Array) -> Array:
     the FE cells, so the FE–particle interaction through the SPH sums conserves momentum.
 
     ``ghost_force`` (n_ghosts, 2) is :attr:`sph.Rates.ghost_force`: minus the pair forces
-    each ghost put on the particles. Each ghost's force goes to its cell's three nodes in
-    proportion to their mass shares; only this rank's ghost cells are applied (ghosts are
-    replicated, their ids carry the owning rank).
+    each ghost put on the particles. Each ghost's force goes to its cell's three nodes by the
+    centroid's shape-function values (1/3 each, matching the ghost's velocity, the node
+    mean); only this rank's ghost cells are applied (ghosts are replicated, their ids carry
+    the owning rank).
     """
     out = np.zeros((fe.n_nodes, 2))
     if ghosts is None or len(ghosts) == 0:
@@ -608,55 +610,10 @@ def ghost_reaction(fe, ghosts, ghost_force: Array) -> Array:
     ids = np.asarray(ghosts.ids)
     mine = (ids >> 40) == fe.comm.rank
     cells = (ids[mine] & ((1 << 40) - 1)).astype(np.int64)
-    frac = fe.node_share[cells] / fe.cell_mass[cells, None]
     nodes = fe.cells[cells]
-    f = ghost_force[mine]
+    f = ghost_force[mine] / 3.0  # the ghost sits at the centroid: φ_a = 1/3 each
     for a in range(3):
         for comp in range(2):
-            out[:, comp] += np.bincount(nodes[:, a], weights=f[:, comp] * frac[:, a],
+            out[:, comp] += np.bincount(nodes[:, a], weights=f[:, comp],
                                         minlength=fe.n_nodes)
     return out
-
-
-def wall_mirror_ghosts(particles, walls, support: float, ids_offset: int = 1 << 50):
-    """Mirror images of the particles near rigid walls, as ghost points (kernel completeness
-    at a wall). Only particles pressing on the wall (normal stress σ_nn < 0) are mirrored,
-    so a wall pushes but never pulls. Returns a GhostSet or None."""
-    from .sph import GhostSet
-
-    P = particles
-    parts = []
-    for k, w in enumerate(walls):
-        n = np.asarray(w.normal, dtype=float)
-        gap = (P.x - np.asarray(w.point)) @ n
-        sig = P.cauchy()
-        snn = np.einsum("i,nij,j->n", n, sig[:, :2, :2], n)
-        sel = np.flatnonzero((gap < support * P.h) & (snn < 0.0))
-        if sel.size == 0:
-            continue
-        Q = np.eye(3)
-        Q[:2, :2] -= 2.0 * np.outer(n, n)
-        x = P.x[sel] - 2.0 * gap[sel, None] * n
-        v = P.v[sel] - 2.0 * (P.v[sel] @ n)[:, None] * n
-        sd = np.einsum("ij,njk,lk->nil", Q, P.sdev[sel], Q)
-        parts.append((x, v, P.m[sel], P.rho[sel], P.h[sel], P.c[sel], sd, P.p[sel], P.q[sel],
-                      ids_offset * (k + 1) + P.id[sel]))
-    if not parts:
-        return None
-    cat = [np.concatenate([p[i] for p in parts]) for i in range(10)]
-    return GhostSet(x=cat[0], v=cat[1], m=cat[2], rho=cat[3], h=cat[4], c=cat[5], sdev=cat[6],
-                    p=cat[7], q=cat[8], ids=cat[9].astype(np.int64))
-
-
-def concat_ghosts(*sets):
-    """One GhostSet from several (None entries skipped); None if all are None."""
-    from .sph import GhostSet
-
-    sets = [g for g in sets if g is not None]
-    if not sets:
-        return None
-    if len(sets) == 1:
-        return sets[0]
-    f = ("x", "v", "m", "rho", "h", "c", "sdev", "p", "q", "ids")
-    return GhostSet(**{k: np.concatenate([np.asarray(getattr(g, k)) for g in sets])
-                       for k in f})

@@ -29,7 +29,6 @@ from .conversion import (
 )
 from .fe import FESolid
 from .interface import (
-    concat_ghosts,
     fe_ghosts,
     find_contacts,
     gather_cells_near,
@@ -39,7 +38,6 @@ from .interface import (
     scatter_nodes,
     segment_geometry,
     slide_line_apply,
-    wall_mirror_ghosts,
 )
 from .materials import PointParameters
 from .scene import Scene
@@ -104,7 +102,6 @@ class Settings:
     convert_anywhere: bool = False
     ghost_momentum: bool = True
     slide_positions: bool = False
-    wall_mirrors: bool = False
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -198,6 +195,9 @@ class Simulation:
             raise ValueError("Settings: method 'coupled' needs a body that can convert; every "
                              "material has conversion_strain = inf")
         self._converted = np.zeros(self.fe.n_cells, dtype=bool)
+        # m: a node this close to a wall is on it (the same on every rank).
+        self._wall_tol = 1e-6 * math.sqrt(self.comm.allreduce(
+            float(self.fe.area0.min(initial=math.inf)), op=MPI.MIN))
         self._segments = None
         self.conversions = 0
         self.slide_line_pairs = 0
@@ -209,7 +209,8 @@ class Simulation:
         self.mode = scene.mode
         # Energy booked outside the bodies' kinetic + internal energy, J. FE terms are
         # rank-local (summed on demand); particle terms are replicated on every rank.
-        self.booked = defaultdict(float)  # contact, eroded_kinetic, eroded_internal
+        # Every key exists on every rank from the start: reductions run over a fixed list.
+        self.booked = {"contact": 0.0, "eroded_kinetic": 0.0, "eroded_internal": 0.0}
         self.booked_particles = defaultdict(float)  # particle_contact, conversion
         self.eroded_mass = 0.0
         self.eroded_momentum = np.zeros(2)
@@ -357,8 +358,8 @@ class Simulation:
                 not for_momentum or self.settings.ghost_momentum)
             if use_ghosts:
                 with self.timers("ghosts"):
-                    # The search runs once a step (the first call); later calls in the same
-                    # step only refresh the cells' values.
+                    # The search (with a skin) runs in the force call at the end of a step;
+                    # the next step's rate call reuses its cells and refreshes their values.
                     cached = self._ghost_cells if self._ghost_step == self.n else None
                     gs, self._ghost_cells = fe_ghosts(
                         self.fe, P, self.settings.h_factor, self.settings.sph.support,
@@ -366,9 +367,6 @@ class Simulation:
                     self._ghost_step = self.n
             self._last_ghosts = gs
             search = self.search if gs is not None or not self._coupled else self.search_plain
-            if self.settings.wall_mirrors and self.walls:
-                gs = concat_ghosts(gs, wall_mirror_ghosts(P, self.walls,
-                                                          self.settings.sph.support))
             rates = compute_rates(P, self.mode, self.settings.sph, gs, search)
         self.timers.seconds["neighbours"] += rates.timings["neighbours"]
         self.timers.calls["neighbours"] += 1
@@ -423,12 +421,13 @@ class Simulation:
         p_v = self._sph_predict(dt, dt_avg) if self.particles.n else None
         if self._coupled and self.particles.n and self._fe_on:
             self._slide_lines()
+            p_v = (p_v[0], self.particles.v)  # after the slide-line correction
         if record:
             self._record(fe_v, p_v, dt)
+        if self.particles.n:  # first, so its ghosts carry σⁿ like the particles
+            self._sph_update(dt)
         if self._fe_on:
             self._fe_update(dt)
-        if self.particles.n:
-            self._sph_update(dt)
         if self._coupled and self._fe_on:
             self._convert()
         self.dt_prev = dt
@@ -555,7 +554,7 @@ class Simulation:
         surf = np.zeros(fe.n_nodes, dtype=bool)
         for w in self.walls:
             gap = (fe.x - np.asarray(w.point)) @ np.asarray(w.normal)
-            surf |= gap <= 1e-6 * float(np.sqrt(fe.area0.min(initial=1.0)))
+            surf |= gap <= self._wall_tol
         surf |= node_flags_from_cells(fe, ~fe.active & self._converted)
         if P.n:
             from scipy.spatial import cKDTree
@@ -623,6 +622,9 @@ class Simulation:
                 return
             nodes = gather_nodes(fe, np.unique(seg_gid))
             seg = np.searchsorted(nodes.gid, seg_gid)
+            if self.mode == "axisymmetric":  # the symmetry axis is not a surface
+                on_axis = np.abs(nodes.x[:, 0]) <= self._wall_tol
+                seg = seg[~(on_axis[seg[:, 0]] & on_axis[seg[:, 1]])]
             reach = self.particle_radius()
             R = float(reach.max())
             # Segments pushed out by the largest radius, each with its own two nodes.
@@ -634,10 +636,12 @@ class Simulation:
             hits = find_contacts(P.x, s2, shifted, max_depth=2.0 * R)
             if hits.slave.size == 0:
                 return
-            d_true = hits.depth - R  # > 0: centre inside the true segment line
+            # Centre within its own radius outside the segment (d_true ≤ 0), or inside.
+            d_true = hits.depth - R
+            near = hits.depth >= R - reach[hits.slave]
             tri = gather_cells_near(fe, P.x[hits.slave], 4.0 * R + float(P.h.max()))
             inside = points_in_triangles(P.x[hits.slave], tri)
-            keep = (d_true <= 0.0) | inside
+            keep = ((d_true <= 0.0) & near) | inside
             if not keep.any():
                 return
             sl, sg = hits.slave[keep], hits.segment[keep]
@@ -684,9 +688,9 @@ class Simulation:
 
     def _erode(self, cells) -> None:
         lost = self.fe.deactivate(cells)
-        own = 1.0  # cells are always owned
-        self.booked["eroded_kinetic"] += own * lost["kinetic"]
-        self.booked["eroded_internal"] += own * lost["internal"]
+        self._segments = None  # the FE surface changed
+        self.booked["eroded_kinetic"] += lost["kinetic"]  # cells are always owned
+        self.booked["eroded_internal"] += lost["internal"]
         self.eroded_mass += lost["mass"]
         self.eroded_momentum += lost["momentum"]
 
@@ -702,7 +706,8 @@ class Simulation:
             ke += float(0.25 * (P.m * ((p_v[0] ** 2).sum(1) + (p_v[1] ** 2).sum(1))).sum())
             mom = mom + (P.m[:, None] * p_v[1]).sum(axis=0)
         ie = self.internal_energy()
-        booked = {k: self._sum(v) for k, v in self.booked.items()}
+        keys = sorted(self.booked)
+        booked = dict(zip(keys, self._sum(np.array([self.booked[k] for k in keys]))))
         booked.update(self.booked_particles)
         row = {"time": self.t, "dt": dt, "step": self.n,
                "active_cells": self._sum(int(fe.active.sum())), "particles": P.n,

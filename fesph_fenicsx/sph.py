@@ -1019,7 +1019,7 @@ def compute_rates(particles: ParticleSet, mode: GeometryMode,
         dv[:, 0] += (sig[:, 0, 0] - sig[:, 2, 2]) / (rho * r_eff)
         dv[:, 1] += sig[:, 0, 1] / (rho * r_eff)
         if not corrected:
-            de += sig[:, 2, 2] * v[:, 0] / (rho * r_eff)
+            de += sig[:, 2, 2] * D[:, 2, 2] / rho  # the hoop rate the stress sees
     t5 = time.perf_counter()
     timings = {"neighbours": (t1 - t0) + (t3 - t2), "extend": t2 - t1, "pair_sums": t4 - t3,
                "finish": t5 - t4, "total": t5 - t0}

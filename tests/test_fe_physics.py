@@ -128,3 +128,32 @@ def test_taylor_fe_parallel_equals_serial():
     ser = taylor_fe(MPI.COMM_SELF)
     for k in ("L", "D", "W"):
         assert math.isclose(par[k], ser[k], rel_tol=5e-3), (k, par, ser)
+
+
+def test_erosion_is_booked():
+    """Erosion's deletion books what it removes: after cells are deleted on one rank only
+    (as happens when only one rank's cells fail), the mass, kinetic and internal energy
+    they take are booked, the balance still closes within 1 % (the Taylor run's bound), and
+    history rows keep being written on every rank (one collective per booked key, present
+    only on the eroding rank, used to hang there)."""
+    comm = MPI.COMM_WORLD
+    sim = Simulation(taylor_scene(comm, 1), Settings(method="fe", end_time=10e-6,
+                                                     rest_fraction=None,
+                                                     history_interval=1e-7))
+    for _ in range(50):
+        sim.step()
+    mass0 = comm.allreduce(float(sim.fe.mass[sim.fe.owned_nodes()].sum()))
+    cells = np.flatnonzero(sim.fe.active)[:3] if comm.rank == 0 else np.zeros(0, int)
+    lost_local = float(sim.fe.node_share[cells].sum())
+    sim._erode(cells)  # what _check_cells does with failed cells about to invert
+    sim.fe.update_mass()
+    rows = len(sim.history)
+    sim.run()
+    assert len(sim.history) > rows
+    lost = comm.allreduce(lost_local)
+    mass1 = comm.allreduce(float(sim.fe.mass[sim.fe.owned_nodes()].sum()))
+    # Mass: the node shares of the deleted cells, to round-off of the sums.
+    assert abs((mass0 - mass1) - lost) < 1e-12 * mass0
+    assert abs(comm.allreduce(sim.eroded_mass) - lost) < 1e-12 * mass0
+    assert sim.history[-1]["booked_eroded_kinetic"] > 0.0
+    assert sim.energy_error() < 1e-2

@@ -371,3 +371,20 @@ def test_planar_volume_smoothing_length_and_time_step(mode):
     np.testing.assert_allclose(dt, 1.0e-3 / 5000.0, rtol=1e-14)
     with pytest.raises(ValueError, match="geometry mode"):
         sph.smoothing_length(h, h, h, "3d_bogus")
+
+
+def test_artificial_stress_backends_agree_and_act_only_in_tension():
+    """Monaghan's artificial stress (an option, off by default): both backends give the same
+    rates in tension, where it changes them; under uniform compression (no tensile principal
+    stress, R = 0) the rates equal those without it to round-off."""
+    mode = "plane_strain"
+    ps = make_block(mode, seed=3, random_state=False)
+    for p, acts in ((-1.0e9, True), (1.0e9, False)):  # tension, compression
+        ps.p = np.full(ps.n, p)
+        off = sph.compute_rates(ps, mode, sph.SPHOptions())
+        on = [sph.compute_rates(ps, mode, sph.SPHOptions(artificial_stress=0.3, backend=b))
+              for b in ("numpy", "numba")]
+        scale = np.abs(off.dv_dt).max()
+        np.testing.assert_allclose(on[0].dv_dt, on[1].dv_dt, atol=1e-11 * scale)
+        changed = np.abs(on[1].dv_dt - off.dv_dt).max() > 1e-3 * scale
+        assert changed == acts, p
