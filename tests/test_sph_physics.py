@@ -226,8 +226,9 @@ def test_taylor_sph_paper_resolution():
     shape. D and W in bands spanning the paper's SPH (11.3 / 9.2 mm) and the experiment
     (13.7 / 8.6 mm) widened by 10 %: D in [10.2, 15.1], W in [7.7, 10.1] mm. Energy
     balance within 2 %. Measured: L 19.53, D 13.94, W 8.49 mm, energy error 0.10 %, at rest
-    (KE 0.99 % of KE₀) at 42.4 µs; FE L 18.96 mm, so SPH/FE − 1 = 3.02 %: just outside,
-    tested (as an expected failure) in :func:`test_taylor_sph_length_vs_fe`."""
+    (KE 0.99 % of KE₀) at 42.4 µs (before the hoop-energy fix; now L 19.51, D 13.95,
+    W 8.50 mm, energy error 1.4 %); the comparison with FE is
+    :func:`test_taylor_sph_length_vs_fe`."""
     comm = MPI.COMM_WORLD
     r = taylor_sph(comm)
     assert r["n"] == 630, r
@@ -239,11 +240,11 @@ def test_taylor_sph_paper_resolution():
     assert r["energy_error"] < 0.02, r
 
 
-@pytest.mark.xfail(reason="issue 3 criterion not met yet: SPH L 19.53 mm is 3.02 % longer "
-                   "than the FE run's 18.96 mm (band 3 %)", strict=False)
 def test_taylor_sph_length_vs_fe():
     """L of the 630-particle run within 3 % of the project's FE result at the paper's
-    resolution (the same model in two discretisations; the issue's band)."""
+    resolution (the same model in two discretisations; the issue's band). Measured:
+    19.51 vs 18.96 mm, +2.93 % — a thin margin (it was 3.02 % until the hoop energy rate
+    used the same blended hoop rate as the stress)."""
     comm = MPI.COMM_WORLD
     r, fe = taylor_sph(comm), taylor_fe(comm)
     assert abs(r["L"] / fe["L"] - 1) < 0.03, (r, fe)
