@@ -306,6 +306,7 @@ class Simulation:
             P = self.particles
             if P.n:
                 self._check_particles()
+            if P.n and self._pending_error is None:
                 cL = constitutive.longitudinal_sound_speed(P.rho, P.p, self._particle_par())
                 length = P.h / s.h_factor
                 speed = np.sqrt((P.v**2).sum(axis=1))
