@@ -13,7 +13,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.spatial import cKDTree
 
-from .sph import NU
+from .sph import smoothing_length
 
 Array = npt.NDArray[np.float64]
 
@@ -28,23 +28,25 @@ def cell_particle_data(fe, cells: npt.ArrayLike, h_factor: float = H_FACTOR) -> 
 
     Position: mean of the cell's node positions. Velocity: mean of the node velocities
     weighted by the cell's node mass shares (exactly the momentum the cell takes from its
-    nodes). h₀ = h_factor·√(A₀) at the reference density, h from eq. (2).
+    nodes). The kinetic energy lost by that averaging, Σ_a ½ m_a |v_a|² − ½ m |v̄|² ≥ 0, is
+    booked into the particle's specific internal energy (§4). h₀ = h_factor·√(A₀) at the
+    reference density, h from eq. (2).
     """
     cells = np.asarray(cells, dtype=np.int64)
     nodes = fe.cells[cells]
     share = fe.node_share[cells]
+    vn = fe.v[nodes]
     mass = share.sum(axis=1)
-    v = (share[:, :, None] * fe.v[nodes]).sum(axis=1) / mass[:, None]
-    x = fe.x[nodes].mean(axis=1)
+    mom = (share[:, :, None] * vn).sum(axis=1)
+    lost = 0.5 * (share * (vn**2).sum(axis=2)).sum(axis=1) - 0.5 * (mom**2).sum(axis=1) / mass
     st = fe.state
     h0 = h_factor * np.sqrt(fe.area0[cells])
-    nu = NU[fe.scene.mode]
-    h = h0 * (fe.par.rho0[cells] / st.rho[cells]) ** (1.0 / nu)
+    h = smoothing_length(h0, fe.par.rho0[cells], st.rho[cells], fe.scene.mode)
     return {"m": mass, "rho": st.rho[cells].copy(), "rho0": fe.par.rho0[cells].copy(),
-            "x": x, "v": v, "h": h, "h0": h0, "mat": fe.material_index[cells],
-            "body": fe.body[cells], "sdev": st.sdev[cells].copy(), "p": st.p[cells].copy(),
-            "q": np.zeros(cells.size), "e": st.e[cells].copy(),
-            "eps_p": st.eps_p[cells].copy(), "source": cells}
+            "x": fe.x[nodes].mean(axis=1), "v": mom / mass[:, None], "h": h, "h0": h0,
+            "mat": fe.material_index[cells], "body": fe.body[cells],
+            "sdev": st.sdev[cells].copy(), "p": st.p[cells].copy(), "q": np.zeros(cells.size),
+            "e": st.e[cells] + lost / mass, "eps_p": st.eps_p[cells].copy(), "source": cells}
 
 
 def lattice_particle_data(fe, body: int, counts: tuple[int, int], h_factor: float = H_FACTOR
@@ -146,37 +148,8 @@ def allgather_particle_data(comm, data: dict) -> dict:
     return out
 
 
-def averaging_energy(fe, cells: npt.ArrayLike) -> Array:
-    """Kinetic energy lost when a cell's node shares move on as one particle (J per cell):
-    Σ_a ½ m_a |v_a|² − ½ m |v̄|², ≥ 0. Booked into the particle's internal energy (§4)."""
-    cells = np.asarray(cells, dtype=np.int64)
-    share = fe.node_share[cells]
-    vn = fe.v[fe.cells[cells]]
-    mass = share.sum(axis=1)
-    mom = (share[:, :, None] * vn).sum(axis=1)
-    return 0.5 * (share * (vn**2).sum(axis=2)).sum(axis=1) - 0.5 * (mom**2).sum(axis=1) / mass
-
-
 def sliding_surface_cells(fe, surface_nodes: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:
     """Active cells on a sliding surface (paper §3.1, Fig. 1): cells with an edge (two nodes)
     on ``surface_nodes`` — nodes in contact with a wall, shared with a converted cell, or
     next to particles. As cells convert the surface moves inward with them."""
     return fe.active & (surface_nodes[fe.cells].sum(axis=1) >= 2)
-
-
-def node_flags_from_cells(fe, mask: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:
-    """Collective. Nodes (owned and ghost) touched by a cell in ``mask`` on any rank."""
-    import dolfinx.fem
-
-    from . import _dolfinx
-
-    fn = getattr(fe, "_flag_fn", None)
-    if fn is None:
-        fn = fe._flag_fn = dolfinx.fem.Function(fe.V)
-    count = np.bincount(fe.cells[mask].ravel(), minlength=fe.n_nodes).astype(float)
-    arr = fn.x.array.reshape(-1, 2)
-    arr[:, 0] = count
-    arr[:, 1] = 0.0
-    _dolfinx.scatter_reverse_add(fn.x)  # counts from other ranks' cells -> owners
-    _dolfinx.scatter_forward(fn.x)  # owners' totals -> ghosts
-    return arr[:, 0] > 0.5

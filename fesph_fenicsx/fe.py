@@ -193,7 +193,7 @@ class FESolid:
         for k, tag in enumerate(self.body_tags):
             cells_k = self.cells[self.body == k]
             self.v[cells_k.ravel()] = scene.bodies[tag].velocity
-        self._mass_fn = dolfinx.fem.Function(self.V)
+        self._nodal_fn = dolfinx.fem.Function(self.V)  # scratch for nodal sums
         self.mass = np.zeros(self.n_nodes)
         self.update_mass()
         self.fixed = self._constraint_mask(scene)
@@ -276,20 +276,26 @@ class FESolid:
         self.msh.geometry.x[self.geo_of_node, :2] = self.x
 
     # -- mass, constraints, forces -------------------------------------------------------
+    def nodal_sum(self, per_cell_node: Array) -> Array:
+        """Collective. Σ over the cells (of every rank) at each local node (owned and ghost)
+        of a per-cell, per-node value (n_cells, 3)."""
+        arr = self._nodal_fn.x.array.reshape(-1, 2)
+        arr[:, 0] = np.bincount(self.cells.ravel(), weights=per_cell_node.ravel(),
+                                minlength=self.n_nodes)
+        arr[:, 1] = 0.0
+        _dolfinx.scatter_reverse_add(self._nodal_fn.x)  # ghost contributions -> owners
+        _dolfinx.scatter_forward(self._nodal_fn.x)  # owners' totals -> ghosts
+        return arr[:, 0].copy()
+
+    def nodes_of(self, cells_mask: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:
+        """Collective. Nodes (owned and ghost) touched by a cell in the mask on any rank."""
+        return self.nodal_sum(np.repeat(cells_mask.astype(float)[:, None], 3, axis=1)) > 0.5
+
     def update_mass(self) -> None:
         """Collective. Lumped nodal mass from the active cells' shares."""
-        local = np.bincount(self.cells.ravel(),
-                            weights=(self.node_share * self.active[:, None]).ravel(),
-                            minlength=self.n_nodes)
-        arr = self._mass_fn.x.array.reshape(-1, 2)
-        arr[:, 0] = local
-        arr[:, 1] = 0.0
-        _dolfinx.scatter_reverse_add(self._mass_fn.x)  # ghost shares -> owners
-        _dolfinx.scatter_forward(self._mass_fn.x)  # owners' totals -> ghosts
-        self.mass = arr[:, 0].copy()
+        self.mass = self.nodal_sum(self.node_share * self.active[:, None])
         # Round-off left by removing shares is not mass: a node with no active cell is free.
         has_cell = np.bincount(self.cells[self.active].ravel(), minlength=self.n_nodes) > 0
-        self._node_has_cell_local = has_cell
         self.mass[~has_cell & (self.mass < 1e-12 * max(1e-300, self.mass.max(initial=0)))] = 0.0
         self.node_active = self.mass > 0.0
         # 1/m, and 0 for nodes outside the FE system (they are frozen).

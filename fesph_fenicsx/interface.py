@@ -507,10 +507,16 @@ class GatheredNodes(NamedTuple):
     m: Array
 
 
-def gather_nodes(fe, gids: IntArray) -> GatheredNodes:
-    """Collective. Position, velocity and mass of the FE nodes ``gids`` (sorted, unique)."""
-    o = fe.n_owned_nodes
-    mine = np.flatnonzero(np.isin(fe.global_node[:o], gids))
+def owned_nodes_among(fe, gids: IntArray) -> IntArray:
+    """Local indices of this rank's owned nodes whose global id is in ``gids``."""
+    return np.flatnonzero(np.isin(fe.global_node[:fe.n_owned_nodes], gids))
+
+
+def gather_nodes(fe, gids: IntArray, mine: IntArray | None = None) -> GatheredNodes:
+    """Collective. Position, velocity and mass of the FE nodes ``gids`` (sorted, unique);
+    ``mine`` = :func:`owned_nodes_among` (fe, gids) if already known."""
+    if mine is None:
+        mine = owned_nodes_among(fe, gids)
     parts = fe.comm.allgather((fe.global_node[mine], fe.x[mine], fe.v[mine], fe.mass[mine]))
     g = np.concatenate([p[0] for p in parts]).astype(np.int64)
     order = np.argsort(g)
@@ -532,7 +538,22 @@ def scatter_nodes(fe, nodes: GatheredNodes, x: Array, v: Array) -> None:
     fe.v[here] = v[pos[here]]
 
 
-def fe_ghosts(fe, particles, h_factor: float, support: float, nu: float, bulk_sound_speed,
+#: Ghost ids pack the owning rank above this many bits of the rank-local cell index.
+_GHOST_CELL_BITS = 40
+
+
+def ghost_ids(rank: int, cells: IntArray) -> IntArray:
+    """Replicated ghost ids of this rank's cells (unique over ranks)."""
+    return (int(rank) << _GHOST_CELL_BITS) + np.asarray(cells, dtype=np.int64)
+
+
+def ghost_owner(ids: IntArray) -> tuple[IntArray, IntArray]:
+    """(owning rank, rank-local cell) of ghost ids."""
+    ids = np.asarray(ids, dtype=np.int64)
+    return ids >> _GHOST_CELL_BITS, ids & ((1 << _GHOST_CELL_BITS) - 1)
+
+
+def fe_ghosts(fe, particles, h_factor: float, support: float, bulk_sound_speed,
               cells: IntArray | None = None):
     """Collective. Active FE cells whose centroid lies in the support of a real particle,
     as ghost ("virtual") particles (paper §3.3, ALGORITHM.md §5.1): the cell's mass, density
@@ -541,37 +562,40 @@ def fe_ghosts(fe, particles, h_factor: float, support: float, nu: float, bulk_so
     Replicated on every rank (like the particles).
 
     Args:
-        cells: this rank's ghost cells from an earlier call in the same step (the search is
-            then skipped and only the values are refreshed), or None to search.
+        cells: this rank's ghost cells from an earlier search (the search is then skipped
+            and only the values are refreshed), or None to search.
 
     Returns:
         (GhostSet or None, this rank's ghost cells).
     """
     from scipy.spatial import cKDTree
 
-    from .sph import GhostSet
+    from .sph import GhostSet, smoothing_length
 
     P = particles
+    mode = fe.scene.mode
+
+    def cell_h(c):
+        return smoothing_length(h_factor * np.sqrt(fe.area0[c]), fe.par.rho0[c],
+                                fe.state.rho[c], mode)
+
     data = None
     if cells is None:
         act = np.flatnonzero(fe.active)
         cells = np.zeros(0, dtype=np.int64)
         if P.n and act.size:
             xc = fe.x[fe.cells[act]].mean(axis=1)
-            h_c = h_factor * np.sqrt(fe.area0[act]) * (
-                fe.par.rho0[act] / fe.state.rho[act]) ** (1.0 / nu)
             # With a 10 % skin: the cells are reused for the next step's first rate call.
-            reach = 1.1 * support * 0.5 * (float(P.h.max()) + h_c.max())
+            reach = 1.1 * support * 0.5 * (float(P.h.max()) + float(cell_h(act).max()))
             d, _ = cKDTree(P.x).query(xc, distance_upper_bound=reach)
             cells = act[np.isfinite(d)]
     c = cells[fe.active[cells]]
     if c.size:
         st = fe.state
-        h_c = h_factor * np.sqrt(fe.area0[c]) * (fe.par.rho0[c] / st.rho[c]) ** (1.0 / nu)
         data = (fe.x[fe.cells[c]].mean(axis=1), fe.v[fe.cells[c]].mean(axis=1),
-                fe.cell_mass[c], st.rho[c], h_c,
+                fe.cell_mass[c], st.rho[c], cell_h(c),
                 bulk_sound_speed(st.rho[c], st.p[c], fe.par.take(c)),
-                st.sdev[c], st.p[c], st.q[c], fe.comm.rank * (1 << 40) + c)
+                st.sdev[c], st.p[c], st.q[c], ghost_ids(fe.comm.rank, c))
     parts = [p for p in fe.comm.allgather(data) if p is not None]
     if not parts:
         return None, cells
@@ -607,9 +631,9 @@ def ghost_reaction(fe, ghosts, ghost_force: Array) -> Array:
     out = np.zeros((fe.n_nodes, 2))
     if ghosts is None or len(ghosts) == 0:
         return out
-    ids = np.asarray(ghosts.ids)
-    mine = (ids >> 40) == fe.comm.rank
-    cells = (ids[mine] & ((1 << 40) - 1)).astype(np.int64)
+    owner, local = ghost_owner(ghosts.ids)
+    mine = owner == fe.comm.rank
+    cells = local[mine]
     nodes = fe.cells[cells]
     f = ghost_force[mine] / 3.0  # the ghost sits at the centroid: φ_a = 1/3 each
     for a in range(3):

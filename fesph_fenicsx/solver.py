@@ -20,10 +20,8 @@ from . import constitutive
 from .conversion import (
     H_FACTOR,
     allgather_particle_data,
-    averaging_energy,
     cell_particle_data,
     lattice_particle_data,
-    node_flags_from_cells,
     points_in_triangles,
     sliding_surface_cells,
 )
@@ -35,13 +33,14 @@ from .interface import (
     gather_nodes,
     ghost_reaction,
     global_boundary_segments,
+    owned_nodes_among,
     scatter_nodes,
     segment_geometry,
     slide_line_apply,
 )
 from .materials import PointParameters
 from .scene import Scene
-from .sph import NU, NeighbourSearch, ParticleSet, SPHOptions, compute_rates
+from .sph import NeighbourSearch, ParticleSet, SPHOptions, compute_rates
 
 METHODS = ("fe", "sph", "coupled")
 
@@ -364,7 +363,7 @@ class Simulation:
                     cached = self._ghost_cells if self._ghost_step == self.n else None
                     gs, self._ghost_cells = fe_ghosts(
                         self.fe, P, self.settings.h_factor, self.settings.sph.support,
-                        NU[self.mode], constitutive.bulk_sound_speed, cells=cached)
+                        constitutive.bulk_sound_speed, cells=cached)
                     self._ghost_step = self.n
             self._last_ghosts = gs
             search = self.search if gs is not None or not self._coupled else self.search_plain
@@ -556,7 +555,7 @@ class Simulation:
         for w in self.walls:
             gap = (fe.x - np.asarray(w.point)) @ np.asarray(w.normal)
             surf |= gap <= self._wall_tol
-        surf |= node_flags_from_cells(fe, ~fe.active & self._converted)
+        surf |= fe.nodes_of(self._converted)
         if P.n:
             from scipy.spatial import cKDTree
 
@@ -565,12 +564,29 @@ class Simulation:
             surf |= np.isfinite(d)
         return surf
 
-    def _particle_on_wall(self) -> np.ndarray:
+    def _surface_segments(self):
+        """Collective. The FE surface for the slide lines, kept until the surface changes:
+        the sorted global ids of its nodes, this rank's owned ones among them, and the
+        segments as indices into the gathered nodes. In axisymmetric mode segments on the
+        symmetry axis are left out (its nodes stay on it: v_r = 0)."""
+        fe = self.fe
+        seg_gid = global_boundary_segments(fe)
+        gids = np.unique(seg_gid)
+        mine = owned_nodes_among(fe, gids)
+        seg = np.searchsorted(gids, seg_gid).reshape(-1, 2)
+        if self.mode == "axisymmetric" and seg.shape[0]:
+            x = gather_nodes(fe, gids, mine).x
+            on_axis = np.abs(x[:, 0]) <= self._wall_tol
+            seg = seg[~(on_axis[seg[:, 0]] & on_axis[seg[:, 1]])]
+        return gids, mine, seg
+
+    def _particle_on_wall(self, idx: np.ndarray) -> np.ndarray:
+        """Whether particles ``idx`` touch a wall (their surface within round-off of it)."""
         P = self.particles
-        on = np.zeros(P.n, dtype=bool)
-        reach = self.particle_radius()
+        reach = self.particle_radius()[idx]
+        on = np.zeros(idx.size, dtype=bool)
         for w in self.walls:
-            gap = (P.x - np.asarray(w.point)) @ np.asarray(w.normal) - reach
+            gap = (P.x[idx] - np.asarray(w.point)) @ np.asarray(w.normal) - reach
             on |= gap <= 1e-9 * reach
         return on
 
@@ -588,8 +604,7 @@ class Simulation:
             cells = np.flatnonzero(cand)
             if self.comm.allreduce(cells.size) == 0:
                 return
-            data = cell_particle_data(fe, cells, s.h_factor)
-            data["e"] = data["e"] + averaging_energy(fe, cells) / data["m"]
+            data = cell_particle_data(fe, cells, s.h_factor)  # books the averaging loss
             fe.deactivate(cells)
             self._converted[cells] = True
             data = allgather_particle_data(self.comm, data)
@@ -616,16 +631,12 @@ class Simulation:
         """
         fe, P = self.fe, self.particles
         with self.timers("slide_lines"):
-            if self._segments is None:
-                self._segments = global_boundary_segments(fe)
-            seg_gid = self._segments
-            if seg_gid.shape[0] == 0:
+            if self._segments is None:  # the FE surface changed (conversion, erosion)
+                self._segments = self._surface_segments()
+            gids, mine, seg = self._segments
+            if seg.shape[0] == 0:
                 return
-            nodes = gather_nodes(fe, np.unique(seg_gid))
-            seg = np.searchsorted(nodes.gid, seg_gid)
-            if self.mode == "axisymmetric":  # the symmetry axis is not a surface
-                on_axis = np.abs(nodes.x[:, 0]) <= self._wall_tol
-                seg = seg[~(on_axis[seg[:, 0]] & on_axis[seg[:, 1]])]
+            nodes = gather_nodes(fe, gids, mine)
             reach = self.particle_radius()
             R = float(reach.max())
             # Segments pushed out by the largest radius, each with its own two nodes.
@@ -650,7 +661,7 @@ class Simulation:
             off = reach[sl, None] * nrm[sg]
             xs = P.x[sl] - off
             vs = P.v[sl].copy()
-            ms = np.where(self._particle_on_wall()[sl], np.inf, P.m[sl])
+            ms = np.where(self._particle_on_wall(sl), np.inf, P.m[sl])
             xm, vm = nodes.x.copy(), nodes.v.copy()
             energy, _ = slide_line_apply(xs, vs, ms, xm, vm, nodes.m, np.arange(sl.size),
                                          seg, sg)
