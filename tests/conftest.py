@@ -109,3 +109,19 @@ def make_mesh(comm):
 def make_tags():
     """Factory fixture: ``make_tags(msh, cell_values=None)`` -> :func:`rectangle_tags`."""
     return rectangle_tags
+
+
+def assert_parallel_equals_serial(run, keys=("L", "D", "W"), rel_tol=5e-3):
+    """Under mpirun: ``run(comm)`` on COMM_WORLD equals the same run repeated by each rank on
+    COMM_SELF (a serial run) within ``rel_tol`` on ``keys``. Skips serially (the suite runs
+    again under mpirun)."""
+    import math
+
+    import pytest
+    from mpi4py import MPI
+
+    if MPI.COMM_WORLD.size == 1:
+        pytest.skip("needs mpirun -n 2 (the suite runs again under mpirun)")
+    par, ser = run(MPI.COMM_WORLD), run(MPI.COMM_SELF)
+    for k in keys:
+        assert math.isclose(par[k], ser[k], rel_tol=rel_tol), (k, par, ser)

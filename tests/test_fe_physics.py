@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import math
-
 import dolfinx.mesh
 import numpy as np
 import pytest
+from conftest import assert_parallel_equals_serial
 from mpi4py import MPI
 
 from fesph_fenicsx import _dolfinx
@@ -121,13 +120,7 @@ def test_taylor_fe_refinement():
 def test_taylor_fe_parallel_equals_serial():
     """Under mpirun the distributed run equals a serial run of the same scene (each rank
     repeats it on COMM_SELF) within 0.5 %; serially this compares a run with itself."""
-    comm = MPI.COMM_WORLD
-    if comm.size == 1:
-        pytest.skip("needs mpirun -n 2 (the suite runs again under mpirun)")
-    par = taylor_fe(comm)
-    ser = taylor_fe(MPI.COMM_SELF)
-    for k in ("L", "D", "W"):
-        assert math.isclose(par[k], ser[k], rel_tol=5e-3), (k, par, ser)
+    assert_parallel_equals_serial(taylor_fe)
 
 
 def test_erosion_is_booked():

@@ -12,6 +12,7 @@ import math
 import dolfinx.mesh
 import numpy as np
 import pytest
+from conftest import assert_parallel_equals_serial
 from mpi4py import MPI
 from test_fe_physics import taylor_fe  # the FE Taylor run, cached once per session
 
@@ -273,13 +274,7 @@ def test_taylor_sph_parallel_equals_serial():
     """Under mpirun the run on COMM_WORLD equals a serial run (each rank repeats it on
     COMM_SELF) within 0.5 % on L, D, W; only the gathering of the FE cells the lattice is
     tested against differs, so they should agree far closer."""
-    comm = MPI.COMM_WORLD
-    if comm.size == 1:
-        pytest.skip("needs mpirun -n 2 (the suite runs again under mpirun)")
-    par = taylor_sph(comm)
-    ser = taylor_sph(MPI.COMM_SELF)
-    for k in ("L", "D", "W"):
-        assert math.isclose(par[k], ser[k], rel_tol=5e-3), (k, par, ser)
+    assert_parallel_equals_serial(taylor_sph)
 
 
 # -- 6. bad input ----------------------------------------------------------------------------
