@@ -228,7 +228,13 @@ class FESolid:
         return _area_kernel(_f64(self.x if x is None else x), self.cells, self.orientation)
 
     def centroid(self, x: Array | None = None) -> Array:
-        return (self.x if x is None else x)[self.cells].mean(axis=1)
+        return self.node_mean(self.x if x is None else x)
+
+    def node_mean(self, field: Array, cells: npt.ArrayLike | None = None) -> Array:
+        """Mean over each cell's three nodes of a nodal field (k, 2), e.g. the centroid of
+        x; all cells, or the cells ``cells``. (Three adds: faster than ``mean(axis=1)``.)"""
+        c = self.cells if cells is None else self.cells[cells]
+        return (field[c[:, 0]] + field[c[:, 1]] + field[c[:, 2]]) / 3.0
 
     def cell_volume(self, x: Array) -> Array:
         """Cell volume: 2π r_c A in axisymmetric mode (ring), A per unit thickness otherwise."""

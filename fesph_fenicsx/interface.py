@@ -45,6 +45,7 @@ nodes of active cells, so a zero nodal mass there is a bug upstream.
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import numba
@@ -55,6 +56,11 @@ from scipy.spatial import cKDTree
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 BoolArray = npt.NDArray[np.bool_]
+
+def allgather(comm, obj) -> list:
+    """Collective. ``comm.allgather(obj)``, without pickling on a single rank."""
+    return [obj] if comm.size == 1 else comm.allgather(obj)
+
 
 XI_TOL_DEFAULT = 1e-6  # tolerance on ξ ∈ [0, 1] in the contact search, 1 (fraction of L)
 DEPTH_FRACTION_DEFAULT = 0.5  # deepest penetration grabbed, fraction of segment length, 1
@@ -374,7 +380,8 @@ def segment_geometry(seg_nodes: npt.ArrayLike, node_x: npt.ArrayLike
 def find_contacts(slave_x: npt.ArrayLike, seg_nodes: npt.ArrayLike, node_x: npt.ArrayLike,
                   *, depth_fraction: float = DEPTH_FRACTION_DEFAULT,
                   max_depth: float | None = None, xi_tol: float = XI_TOL_DEFAULT,
-                  slave_node: npt.ArrayLike | None = None) -> Contacts:
+                  slave_node: npt.ArrayLike | None = None,
+                  candidates: tuple[npt.ArrayLike, npt.ArrayLike] | None = None) -> Contacts:
     """Penetrating slave points vs master segments (spatial search, not all pairs).
 
     A slave p penetrates segment k (x₁ → x₂, length L, outward normal n) when
@@ -394,6 +401,9 @@ def find_contacts(slave_x: npt.ArrayLike, seg_nodes: npt.ArrayLike, node_x: npt.
         xi_tol: tolerance on ξ ∈ [0, 1], 1.
         slave_node: (Ns,) optional node index of each slave in ``node_x`` (−1 for none); a
             slave is never paired with a segment it is an end node of.
+        candidates: (slave indices, segment indices) of candidate pairs that include every
+            penetrating pair (e.g. from :class:`VerletPairs` with
+            :func:`contact_search_radius`), instead of the k-d tree search.
 
     Returns:
         :class:`Contacts`, one row per penetrating slave, sorted by slave index.
@@ -404,32 +414,148 @@ def find_contacts(slave_x: npt.ArrayLike, seg_nodes: npt.ArrayLike, node_x: npt.
     empty = Contacts(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
     if xsl.shape[0] == 0 or seg.shape[0] == 0:
         return empty
-    length, tau, nrm = segment_geometry(seg, xn)
+    length, _, _ = segment_geometry(seg, xn)
     if not np.all(length > 0.0):
         k = int(np.flatnonzero(~(length > 0.0))[0])
         raise ValueError(f"find_contacts: segment {k} (nodes {seg[k].tolist()}) has zero length")
     dmax = np.full(seg.shape[0], max_depth) if max_depth is not None else depth_fraction * length
-    radius = np.hypot((0.5 + xi_tol) * length.max(), dmax.max()) * (1.0 + 1e-12)
-    x1 = xn[seg[:, 0]]
-    mid = 0.5 * (x1 + xn[seg[:, 1]])
-    cand = cKDTree(mid).sparse_distance_matrix(cKDTree(xsl), radius, output_type="ndarray")
-    ks = cand["i"].astype(np.int64)
-    ps = cand["j"].astype(np.int64)
-    r = xsl[ps] - x1[ks]
-    xi = np.einsum("ij,ij->i", r, tau[ks]) / length[ks]
-    d = np.einsum("ij,ij->i", r, nrm[ks])
-    ok = (xi >= -xi_tol) & (xi <= 1.0 + xi_tol) & (d < 0.0) & (-d <= dmax[ks])
-    if slave_node is not None:
-        sn = np.asarray(slave_node, dtype=np.int64)[ps]
-        ok &= (seg[ks, 0] != sn) & (seg[ks, 1] != sn)
-    ks, ps, xi, depth = ks[ok], ps[ok], xi[ok], -d[ok]
-    if ps.size == 0:
-        return empty
-    order = np.lexsort((ks, depth, ps))  # by slave, then depth, then segment
-    ks, ps, xi, depth = ks[order], ps[order], xi[order], depth[order]
-    first = np.ones(ps.size, dtype=bool)
-    first[1:] = ps[1:] != ps[:-1]
-    return Contacts(ps[first], ks[first], np.clip(xi[first], 0.0, 1.0), depth[first])
+    if candidates is None:
+        radius = contact_search_radius(length, dmax, xi_tol)
+        mid = 0.5 * (xn[seg[:, 0]] + xn[seg[:, 1]])
+        cand = cKDTree(mid).sparse_distance_matrix(cKDTree(xsl), radius, output_type="ndarray")
+        ps, ks = cand["j"].astype(np.int64), cand["i"].astype(np.int64)
+    else:
+        ps, ks = (np.asarray(a, dtype=np.int64) for a in candidates)
+    sn = (np.full(xsl.shape[0], -1, dtype=np.int64) if slave_node is None
+          else np.asarray(slave_node, dtype=np.int64))
+    best_k, best_xi, best_d = _best_contacts(ps, ks, xsl, seg, xn, dmax, float(xi_tol), sn)
+    hit = np.flatnonzero(best_k >= 0)
+    return Contacts(hit, best_k[hit], np.clip(best_xi[hit], 0.0, 1.0), best_d[hit])
+
+
+def contact_search_radius(length: Array, dmax: Array, xi_tol: float = XI_TOL_DEFAULT) -> float:
+    """Distance from a segment's midpoint within which every slave that penetrates it lies
+    (:func:`find_contacts`): √(((½ + xi_tol) L_max)² + D_max²), m."""
+    if length.size == 0:
+        return 0.0
+    return float(np.hypot((0.5 + xi_tol) * length.max(), dmax.max())) * (1.0 + 1e-12)
+
+
+@numba.njit(cache=True)
+def _best_contacts(ps, ks, xsl, seg, xn, dmax, xi_tol, slave_node):  # pragma: no cover
+    """Over candidate pairs (ps[c], ks[c]): per slave the penetrated segment of least depth
+    (ties: lowest segment index); best_k = −1 where none."""
+    ns = xsl.shape[0]
+    best_k = np.full(ns, -1, dtype=np.int64)
+    best_xi = np.zeros(ns)
+    best_d = np.full(ns, np.inf)
+    for c in range(ps.shape[0]):
+        p, k = ps[c], ks[c]
+        a, b = seg[k, 0], seg[k, 1]
+        if slave_node[p] == a or slave_node[p] == b:
+            continue
+        tx, ty = xn[b, 0] - xn[a, 0], xn[b, 1] - xn[a, 1]
+        length = np.hypot(tx, ty)
+        tx, ty = tx / length, ty / length
+        rx, ry = xsl[p, 0] - xn[a, 0], xsl[p, 1] - xn[a, 1]
+        xi = (rx * tx + ry * ty) / length
+        d = rx * ty - ry * tx  # n = (τ_y, −τ_x)
+        if xi < -xi_tol or xi > 1.0 + xi_tol or not d < 0.0 or -d > dmax[k]:
+            continue
+        depth = -d
+        if depth < best_d[p] or (depth == best_d[p] and k < best_k[p]):
+            best_k[p], best_xi[p], best_d[p] = k, xi, depth
+    return best_k, best_xi, best_d
+
+
+class VerletPairs:
+    """Candidate pairs between two moving point sets with a Verlet skin.
+
+    :meth:`pairs` returns index pairs (a, b) that include every pair with
+    |x_a − x_b| < radius. At a build they are the pairs within (1 + skin)·radius; the list is
+    reused while radius + d_a + d_b ≤ the build radius, d_a and d_b bounds on how far the
+    points of each set moved since the build (by default the largest displacement of the
+    points given), and the caller's ``key`` and both set sizes are unchanged.
+    Rank-local: no communication.
+    """
+
+    def __init__(self, skin: float = 0.25):
+        if not skin >= 0.0:
+            raise ValueError(f"VerletPairs: 'skin' must be >= 0, got {skin!r}")
+        self.skin = float(skin)
+        self.n_builds = 0
+        self._key = None
+        self._radius = -1.0
+        self._xa0 = self._xb0 = np.zeros((0, 2))
+        self.a = self.b = np.zeros(0, dtype=np.int64)
+
+    def pairs(self, xa: Array, xb: Array, radius: float, key=None,
+              moved_b: float | None = None) -> tuple[IntArray, IntArray]:
+        """Candidate pairs; ``moved_b`` overrides the displacement bound of set b (m)."""
+        same = (key == self._key and xa.shape == self._xa0.shape
+                and xb.shape == self._xb0.shape)
+        if same:
+            da = _max_displacement(xa, self._xa0)
+            db = _max_displacement(xb, self._xb0) if moved_b is None else moved_b
+            if radius + da + db <= self._radius:
+                return self.a, self.b
+        self._radius = (1.0 + self.skin) * radius
+        if xa.shape[0] and xb.shape[0] and radius > 0.0:
+            m = cKDTree(xa).sparse_distance_matrix(cKDTree(xb), self._radius,
+                                                   output_type="ndarray")
+            self.a, self.b = m["i"].astype(np.int64), m["j"].astype(np.int64)
+        else:
+            self.a = self.b = np.zeros(0, dtype=np.int64)
+        self._xa0, self._xb0 = xa.copy(), xb.copy()
+        self._key = key
+        self.n_builds += 1
+        return self.a, self.b
+
+
+def _max_displacement(x: Array, x0: Array) -> float:
+    if x.shape[0] == 0:
+        return 0.0
+    d = x - x0
+    return math.sqrt(float(np.max(np.einsum("ni,ni->n", d, d))))
+
+
+@numba.njit(cache=True)
+def cell_centroids(x, cells, idx):  # pragma: no cover
+    """Centroids (k, 2) of the triangles ``cells[idx]`` and the largest centroid–vertex
+    distance among them (a point inside one of them is that close to its centroid)."""
+    cen = np.empty((idx.shape[0], 2))
+    size2 = 0.0
+    for k in range(idx.shape[0]):
+        c = idx[k]
+        for d in range(2):
+            cen[k, d] = (x[cells[c, 0], d] + x[cells[c, 1], d] + x[cells[c, 2], d]) / 3.0
+        for a in range(3):
+            dx = x[cells[c, a], 0] - cen[k, 0]
+            dy = x[cells[c, a], 1] - cen[k, 1]
+            size2 = max(size2, dx * dx + dy * dy)
+    return cen, np.sqrt(size2)
+
+
+@numba.njit(cache=True)
+def points_in_cells(pts, x, cells, pt, cell, tol=-1e-12):  # pragma: no cover
+    """Whether each point lies in (or on) one of the triangles (node positions ``x``,
+    vertices ``cells``) it is paired with in the candidate pairs (pt[k], cell[k])
+    (barycentric test, tolerance ``tol``)."""
+    inside = np.zeros(pts.shape[0], dtype=np.bool_)
+    for k in range(pt.shape[0]):
+        p, c = pt[k], cell[k]
+        if inside[p]:
+            continue
+        ax, ay = x[cells[c, 0], 0], x[cells[c, 0], 1]
+        bx, by = x[cells[c, 1], 0], x[cells[c, 1], 1]
+        cx, cy = x[cells[c, 2], 0], x[cells[c, 2], 1]
+        px, py = pts[p, 0], pts[p, 1]
+        d = (by - cy) * (ax - cx) + (cx - bx) * (ay - cy)
+        l1 = ((by - cy) * (px - cx) + (cx - bx) * (py - cy)) / d
+        l2 = ((cy - ay) * (px - cx) + (ax - cx) * (py - cy)) / d
+        if l1 >= tol and l2 >= tol and 1.0 - l1 - l2 >= tol:
+            inside[p] = True
+    return inside
 
 
 def boundary_segments(cells: npt.ArrayLike, active: npt.ArrayLike | None = None,
@@ -478,7 +604,7 @@ def boundary_segments(cells: npt.ArrayLike, active: npt.ArrayLike | None = None,
 def gather_active_cells(fe) -> tuple[IntArray, Array]:
     """Collective. Global node ids (n, 3) and positions (n, 3, 2) of all active cells."""
     sel = fe.active
-    parts = fe.comm.allgather((fe.global_node[fe.cells[sel]], fe.x[fe.cells[sel]]))
+    parts = allgather(fe.comm, (fe.global_node[fe.cells[sel]], fe.x[fe.cells[sel]]))
     gid = np.concatenate([p[0] for p in parts]).astype(np.int64)
     xy = np.concatenate([p[1] for p in parts])
     return gid, xy
@@ -517,7 +643,7 @@ def gather_nodes(fe, gids: IntArray, mine: IntArray | None = None) -> GatheredNo
     ``mine`` = :func:`owned_nodes_among` (fe, gids) if already known."""
     if mine is None:
         mine = owned_nodes_among(fe, gids)
-    parts = fe.comm.allgather((fe.global_node[mine], fe.x[mine], fe.v[mine], fe.mass[mine]))
+    parts = allgather(fe.comm, (fe.global_node[mine], fe.x[mine], fe.v[mine], fe.mass[mine]))
     g = np.concatenate([p[0] for p in parts]).astype(np.int64)
     order = np.argsort(g)
     cat = [np.concatenate([p[k] for p in parts])[order] for k in (1, 2, 3)]
@@ -553,69 +679,100 @@ def ghost_owner(ids: IntArray) -> tuple[IntArray, IntArray]:
     return ids >> _GHOST_CELL_BITS, ids & ((1 << _GHOST_CELL_BITS) - 1)
 
 
-def fe_ghosts(fe, particles, h_factor: float, support: float, bulk_sound_speed,
-              cells: IntArray | None = None):
-    """Collective. Active FE cells whose centroid lies in the support of a real particle,
-    as ghost ("virtual") particles (paper §3.3, ALGORITHM.md §5.1): the cell's mass, density
-    and stress, the mean of its nodes' positions and velocities, h from eq. (2) with
-    h₀ = h_factor √A₀. They take part in the particles' sums and are moved by FE.
-    Replicated on every rank (like the particles).
+class GhostSearch:
+    """Verlet-skin list of this rank's ghost-candidate cells (paper §3.3, ALGORITHM.md §5.1).
 
-    Args:
-        cells: this rank's ghost cells from an earlier search (the search is then skipped
-            and only the values are refreshed), or None to search.
+    At a build it keeps the active cells whose centroid lies within
+    R = (1 + skin) κ (max h_particle + max h_cell)/2 of a particle. The list is reused while
+    2 d_max + κ (max h_particle + max h_cell)/2 ≤ R, d_max the largest displacement of a
+    particle or candidate centroid since the build: then every cell that is now in a
+    particle's support was a candidate. It is rebuilt when the particles change in number
+    or a candidate cell is deactivated. Candidates outside every support have no pair in
+    the SPH sums, so they change nothing but the order of summation.
 
-    Returns:
-        (GhostSet or None, this rank's ghost cells).
+    The decision is rank-local (each rank keeps its own cells); :func:`fe_ghosts` is the
+    collective part.
     """
-    from scipy.spatial import cKDTree
 
-    from .sph import GhostSet, smoothing_length
+    def __init__(self, skin: float = 0.1):
+        if not skin >= 0.0:
+            raise ValueError(f"GhostSearch: 'skin' must be >= 0, got {skin!r}")
+        self.skin = float(skin)
+        self.n_builds = 0
+        self.cells = np.zeros(0, dtype=np.int64)
+        self._radius = -1.0
+        self._n_particles = -1
+        self._xp0 = np.zeros((0, 2))
+        self._xc0 = np.zeros((0, 2))
 
-    P = particles
-    mode = fe.scene.mode
-
-    def cell_h(c):
-        return smoothing_length(h_factor * np.sqrt(fe.area0[c]), fe.par.rho0[c],
-                                fe.state.rho[c], mode)
-
-    data = None
-    if cells is None:
+    def update(self, fe, particles, h_factor: float, support: float) -> IntArray:
+        """This rank's candidate cells, rebuilt if needed."""
+        P = particles
         act = np.flatnonzero(fe.active)
-        cells = np.zeros(0, dtype=np.int64)
-        if P.n and act.size:
-            xc = fe.x[fe.cells[act]].mean(axis=1)
-            # With a 10 % skin: the cells are reused for the next step's first rate call.
-            reach = 1.1 * support * 0.5 * (float(P.h.max()) + float(cell_h(act).max()))
-            d, _ = cKDTree(P.x).query(xc, distance_upper_bound=reach)
-            cells = act[np.isfinite(d)]
+        if P.n == 0 or act.size == 0:
+            self._n_particles = -1
+            self.cells = np.zeros(0, dtype=np.int64)
+            return self.cells
+        h_cell = float(_cell_h(fe, act, h_factor).max())
+        reach = support * 0.5 * (float(P.h.max()) + h_cell)
+        if (P.n == self._n_particles and fe.active[self.cells].all()
+                and 2.0 * self._displacement(fe, P) + reach <= self._radius):
+            return self.cells
+        from scipy.spatial import cKDTree
+
+        self._radius = (1.0 + self.skin) * reach
+        xc = fe.node_mean(fe.x, act)
+        d, _ = cKDTree(P.x).query(xc, distance_upper_bound=self._radius)
+        near = np.isfinite(d)
+        self.cells = act[near]
+        self._xc0 = xc[near]
+        self._xp0 = P.x.copy()
+        self._n_particles = P.n
+        self.n_builds += 1
+        return self.cells
+
+    def _displacement(self, fe, P) -> float:
+        d = P.x - self._xp0
+        d2 = float(np.max(np.einsum("ni,ni->n", d, d)))
+        if self.cells.size:
+            d = fe.node_mean(fe.x, self.cells) - self._xc0
+            d2 = max(d2, float(np.max(np.einsum("ni,ni->n", d, d))))
+        return math.sqrt(d2)
+
+
+def _cell_h(fe, c: IntArray, h_factor: float) -> Array:
+    """h of cells ``c`` as ghosts: eq. (2) with h₀ = h_factor √A₀."""
+    from .sph import smoothing_length
+
+    return smoothing_length(h_factor * np.sqrt(fe.area0[c]), fe.par.rho0[c], fe.state.rho[c],
+                            fe.scene.mode)
+
+
+def fe_ghosts(fe, cells: IntArray, h_factor: float, bulk_sound_speed):
+    """Collective. This rank's ghost cells ``cells`` (from :class:`GhostSearch`) as ghost
+    ("virtual") particles of all ranks (paper §3.3, ALGORITHM.md §5.1): the cell's mass,
+    density and stress, the mean of its nodes' positions and velocities, h from eq. (2) with
+    h₀ = h_factor √A₀. They take part in the particles' sums and are moved by FE.
+    Replicated on every rank (like the particles). Returns a GhostSet, or None if no rank
+    has ghosts.
+    """
+    from .sph import GhostSet
+
     c = cells[fe.active[cells]]
+    data = None
     if c.size:
         st = fe.state
-        data = (fe.x[fe.cells[c]].mean(axis=1), fe.v[fe.cells[c]].mean(axis=1),
-                fe.cell_mass[c], st.rho[c], cell_h(c),
-                bulk_sound_speed(st.rho[c], st.p[c], fe.par.take(c)),
+        data = (fe.node_mean(fe.x, c), fe.node_mean(fe.v, c), fe.cell_mass[c], st.rho[c],
+                _cell_h(fe, c, h_factor), bulk_sound_speed(st.rho[c], st.p[c], fe.par.take(c)),
                 st.sdev[c], st.p[c], st.q[c], ghost_ids(fe.comm.rank, c))
-    parts = [p for p in fe.comm.allgather(data) if p is not None]
+    parts = allgather(fe.comm, data)
+    parts = [p for p in parts if p is not None]
     if not parts:
-        return None, cells
-    cat = [np.concatenate([p[k] for p in parts]) for k in range(10)]
+        return None
+    cat = parts[0] if len(parts) == 1 else [np.concatenate([p[k] for p in parts])
+                                            for k in range(10)]
     return GhostSet(x=cat[0], v=cat[1], m=cat[2], rho=cat[3], h=cat[4], c=cat[5],
-                    sdev=cat[6], p=cat[7], q=cat[8], ids=cat[9].astype(np.int64)), cells
-
-
-def gather_cells_near(fe, points: Array, radius: float) -> Array:
-    """Collective. Node positions (k, 3, 2) of the active cells (all ranks) whose centroid
-    lies within ``radius`` of one of ``points`` (replicated on every rank)."""
-    from scipy.spatial import cKDTree
-
-    act = np.flatnonzero(fe.active)
-    tri = np.zeros((0, 3, 2))
-    if points.shape[0] and act.size:
-        xc = fe.x[fe.cells[act]].mean(axis=1)
-        d, _ = cKDTree(points).query(xc, distance_upper_bound=radius)
-        tri = fe.x[fe.cells[act[np.isfinite(d)]]]
-    return np.concatenate(fe.comm.allgather(tri))
+                    sdev=cat[6], p=cat[7], q=cat[8], ids=np.asarray(cat[9], dtype=np.int64))
 
 
 def ghost_reaction(fe, ghosts, ghost_force: Array) -> Array:

@@ -22,18 +22,21 @@ from .conversion import (
     allgather_particle_data,
     cell_particle_data,
     lattice_particle_data,
-    points_in_triangles,
     sliding_surface_cells,
 )
 from .fe import FESolid
 from .interface import (
+    GhostSearch,
+    VerletPairs,
+    cell_centroids,
+    contact_search_radius,
     fe_ghosts,
     find_contacts,
-    gather_cells_near,
     gather_nodes,
     ghost_reaction,
     global_boundary_segments,
     owned_nodes_among,
+    points_in_cells,
     scatter_nodes,
     segment_geometry,
     slide_line_apply,
@@ -194,10 +197,14 @@ class Simulation:
             raise ValueError("Settings: method 'coupled' needs a body that can convert; every "
                              "material has conversion_strain = inf")
         self._converted = np.zeros(self.fe.n_cells, dtype=bool)
+        self._converted_nodes = np.zeros(self.fe.n_nodes, dtype=bool)  # on any rank
         # m: a node this close to a wall is on it (the same on every rank).
         self._wall_tol = 1e-6 * math.sqrt(self.comm.allreduce(
             float(self.fe.area0.min(initial=math.inf)), op=MPI.MIN))
         self._segments = None
+        self._segments_version = 0
+        self._slide_pairs = VerletPairs()  # particle–segment candidates of the slide lines
+        self._cell_pairs = VerletPairs()  # particle–cell candidates for "inside a cell"
         self.conversions = 0
         self.slide_line_pairs = 0
         self.history_measures = history_measures
@@ -225,7 +232,8 @@ class Simulation:
                 self._all_cells_to_particles()
         self._fe_on = self.comm.allreduce(int(self.fe.active.any())) > 0
         self._last_ghosts = None
-        self._ghost_cells, self._ghost_step = None, -1
+        self.ghost_search = GhostSearch(skin=settings.sph.skin)
+        self._ghost_conversions = -1
         self._de_at_n = np.zeros(0)
         self.f = np.zeros_like(self.fe.x)
         self._forces()
@@ -358,13 +366,15 @@ class Simulation:
                 not for_momentum or self.settings.ghost_momentum)
             if use_ghosts:
                 with self.timers("ghosts"):
-                    # The search (with a skin) runs in the force call at the end of a step;
-                    # the next step's rate call reuses its cells and refreshes their values.
-                    cached = self._ghost_cells if self._ghost_step == self.n else None
-                    gs, self._ghost_cells = fe_ghosts(
-                        self.fe, P, self.settings.h_factor, self.settings.sph.support,
-                        constitutive.bulk_sound_speed, cells=cached)
-                    self._ghost_step = self.n
+                    h_factor = self.settings.h_factor
+                    # The force call at the end of a step sees the positions of the rate
+                    # call before it: its ghost cells stand unless a conversion came between.
+                    if not (for_momentum and self._ghost_conversions == self.conversions):
+                        self.ghost_search.update(self.fe, P, h_factor,
+                                                 self.settings.sph.support)
+                        self._ghost_conversions = self.conversions
+                    gs = fe_ghosts(self.fe, self.ghost_search.cells, h_factor,
+                                   constitutive.bulk_sound_speed)
             self._last_ghosts = gs
             search = self.search if gs is not None or not self._coupled else self.search_plain
             rates = compute_rates(P, self.mode, self.settings.sph, gs, search)
@@ -547,21 +557,24 @@ class Simulation:
             P.update_smoothing_length(self.mode)
 
     # -- coupled method ---------------------------------------------------------------------
-    def _surface_nodes(self) -> np.ndarray:
-        """Collective. FE nodes on a sliding surface: in contact with a wall, shared with a
-        converted cell, or within one particle spacing of a particle."""
+    def _surface_nodes(self, nodes: np.ndarray | None = None) -> np.ndarray:
+        """FE nodes on a sliding surface: in contact with a wall, shared with a converted
+        cell, or within one particle spacing of a particle. Only the nodes ``nodes`` (local
+        indices) are tested if given; the mask is False elsewhere."""
         fe, P = self.fe, self.particles
-        surf = np.zeros(fe.n_nodes, dtype=bool)
+        idx = np.arange(fe.n_nodes) if nodes is None else np.unique(nodes)
+        x = fe.x[idx]
+        on = self._converted_nodes[idx].copy()
         for w in self.walls:
-            gap = (fe.x - np.asarray(w.point)) @ np.asarray(w.normal)
-            surf |= gap <= self._wall_tol
-        surf |= fe.nodes_of(self._converted)
+            on |= (x - np.asarray(w.point)) @ np.asarray(w.normal) <= self._wall_tol
         if P.n:
             from scipy.spatial import cKDTree
 
-            d, _ = cKDTree(P.x).query(fe.x, distance_upper_bound=float(
+            d, _ = cKDTree(P.x).query(x, distance_upper_bound=float(
                 2.0 * self.particle_radius().max()))
-            surf |= np.isfinite(d)
+            on |= np.isfinite(d)
+        surf = np.zeros(fe.n_nodes, dtype=bool)
+        surf[idx] = on
         return surf
 
     def _surface_segments(self):
@@ -600,13 +613,14 @@ class Simulation:
             if self.comm.allreduce(int(cand.any())) == 0:
                 return
             if not s.convert_anywhere:
-                cand &= sliding_surface_cells(fe, self._surface_nodes())
+                cand &= sliding_surface_cells(fe, self._surface_nodes(fe.cells[cand]))
             cells = np.flatnonzero(cand)
             if self.comm.allreduce(cells.size) == 0:
                 return
             data = cell_particle_data(fe, cells, s.h_factor)  # books the averaging loss
             fe.deactivate(cells)
             self._converted[cells] = True
+            self._converted_nodes = fe.nodes_of(self._converted)
             data = allgather_particle_data(self.comm, data)
             self.particles.append(**data)
             self.a_particles = np.zeros((self.particles.n, 2))
@@ -633,6 +647,7 @@ class Simulation:
         with self.timers("slide_lines"):
             if self._segments is None:  # the FE surface changed (conversion, erosion)
                 self._segments = self._surface_segments()
+                self._segments_version += 1
             gids, mine, seg = self._segments
             if seg.shape[0] == 0:
                 return
@@ -640,19 +655,23 @@ class Simulation:
             reach = self.particle_radius()
             R = float(reach.max())
             # Segments pushed out by the largest radius, each with its own two nodes.
-            _, _, nrm = segment_geometry(seg, nodes.x)
+            length, _, nrm = segment_geometry(seg, nodes.x)
             shifted = np.concatenate([nodes.x[seg[:, 0]] + R * nrm,
                                       nodes.x[seg[:, 1]] + R * nrm])
-            s2 = np.stack([np.arange(seg.shape[0]), seg.shape[0] + np.arange(seg.shape[0])],
-                          axis=1)
-            hits = find_contacts(P.x, s2, shifted, max_depth=2.0 * R)
+            ns = seg.shape[0]
+            s2 = np.stack([np.arange(ns), ns + np.arange(ns)], axis=1)
+            # Candidate (particle, segment) pairs from a Verlet list over the segments'
+            # midpoints, kept while the FE surface is the same one.
+            radius = contact_search_radius(length, np.array([2.0 * R]))
+            pairs = self._slide_pairs.pairs(P.x, 0.5 * (shifted[:ns] + shifted[ns:]), radius,
+                                            key=self._segments_version)
+            hits = find_contacts(P.x, s2, shifted, max_depth=2.0 * R, candidates=pairs)
             if hits.slave.size == 0:
                 return
             # Centre within its own radius outside the segment (d_true ≤ 0), or inside.
             d_true = hits.depth - R
             near = hits.depth >= R - reach[hits.slave]
-            tri = gather_cells_near(fe, P.x[hits.slave], 4.0 * R + float(P.h.max()))
-            inside = points_in_triangles(P.x[hits.slave], tri)
+            inside = self._particles_in_cells()[hits.slave]
             keep = ((d_true <= 0.0) & near) | inside
             if not keep.any():
                 return
@@ -678,6 +697,22 @@ class Simulation:
             fe.v[fe.fixed] = 0.0
             self.booked_particles["slide_line"] += float(energy.sum())
             self.slide_line_pairs += int(sl.size)
+
+    def _particles_in_cells(self) -> np.ndarray:
+        """Collective. Whether each particle's centre lies inside an active FE cell (of any
+        rank). Candidates: cells whose centroid is within the largest centroid–vertex
+        distance of the particle (a Verlet list, rank-local)."""
+        fe, P = self.fe, self.particles
+        act = np.flatnonzero(fe.active)
+        inside = np.zeros(P.n, dtype=bool)
+        if act.size:
+            cen, size = cell_centroids(fe.x, fe.cells, act)
+            pt, cell = self._cell_pairs.pairs(P.x, cen, size * (1.0 + 1e-9),
+                                              key=self._segments_version)
+            inside = points_in_cells(P.x, fe.x, fe.cells, pt, act[cell])
+        if self.comm.size > 1:
+            inside = self.comm.allreduce(inside.astype(np.uint8), op=MPI.MAX) > 0
+        return inside
 
     def _check_cells(self, area) -> None:
         """Erode failed cells about to invert; any other inverted cell stops the run."""

@@ -543,6 +543,8 @@ class NeighbourSearch:
             (i, j, xᵢⱼ = xᵢ − xⱼ (k, 2) in m, h_ij (k,) in m), extended indexing, i < j, i real.
         """
         i, j = self.pairs_i, self.pairs_j
+        if HAVE_NUMBA:
+            return _active_pairs_loop(i, j, np.ascontiguousarray(xe), he, self.support)
         dx = xe[i] - xe[j]
         hij = 0.5 * (he[i] + he[j])
         r2 = np.einsum("ki,ki->k", dx, dx)
@@ -785,6 +787,90 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
                 es[a] += mb * wE
                 ev[a] += mb * wV
 
+    @_nb.njit(cache=True)
+    def _active_pairs_loop(pi, pj, xe, he, support):  # pragma: no cover
+        """NeighbourSearch.active_pairs in one compiled pass (same pairs, same order)."""
+        m = pi.shape[0]
+        keep = np.empty(m, dtype=np.bool_)
+        dx = np.empty((m, 2))
+        hij = np.empty(m)
+        k = 0
+        for c in range(m):
+            a, b = pi[c], pj[c]
+            d0 = xe[a, 0] - xe[b, 0]
+            d1 = xe[a, 1] - xe[b, 1]
+            hh = 0.5 * (he[a] + he[b])
+            ok = d0 * d0 + d1 * d1 < (support * hh) ** 2
+            keep[c] = ok
+            if ok:
+                dx[k, 0], dx[k, 1], hij[k] = d0, d1, hh
+                k += 1
+        return pi[keep], pj[keep], dx[:k].copy(), hij[:k].copy()
+
+    @_nb.njit(cache=True)
+    def _finish_loop(A, Gv, Gs, Fs, Fv, es, ev, x, v, h, rho, sig, axi, r_min_factor,
+                     axis_blend, cond_tol, corrected):  # pragma: no cover
+        """Step 3-4 of :func:`compute_rates` per particle, as its NumPy lines do them."""
+        n = A.shape[0]
+        D = np.zeros((n, 3, 3))
+        Wsp = np.zeros((n, 3, 3))
+        L = np.empty((n, 2, 2))
+        drho = np.empty(n)
+        dv = np.empty((n, 2))
+        de = np.empty(n)
+        bad = np.zeros(n, dtype=np.bool_)
+        inv = np.empty((2, 2))
+        for a in range(n):
+            det = A[a, 0, 0] * A[a, 1, 1] - A[a, 0, 1] * A[a, 1, 0]
+            fro2 = (A[a, 0, 0] ** 2 + A[a, 0, 1] ** 2 + A[a, 1, 0] ** 2 + A[a, 1, 1] ** 2)
+            if fro2 > 1.0e-16 and abs(det) >= cond_tol * 0.5 * fro2:
+                inv[0, 0] = A[a, 1, 1] / det
+                inv[1, 1] = A[a, 0, 0] / det
+                inv[0, 1] = -A[a, 0, 1] / det
+                inv[1, 0] = -A[a, 1, 0] / det
+            else:
+                bad[a] = True
+                inv[0, 0], inv[0, 1], inv[1, 0], inv[1, 1] = 1.0, 0.0, 0.0, 1.0
+            for k in range(2):
+                for b in range(2):
+                    L[a, k, b] = Gv[a, k, 0] * inv[0, b] + Gv[a, k, 1] * inv[1, b]
+            for k in range(2):
+                for b in range(2):
+                    D[a, k, b] = 0.5 * (L[a, k, b] + L[a, b, k])
+                    Wsp[a, k, b] = 0.5 * (L[a, k, b] - L[a, b, k])
+            r_eff = 1.0
+            if axi:
+                r_eff = max(x[a, 0], r_min_factor * h[a])
+                dtt = v[a, 0] / r_eff
+                if axis_blend > 0.0:
+                    wgt = min(x[a, 0] / (axis_blend * h[a]), 1.0)
+                    dtt = wgt * dtt + (1.0 - wgt) * D[a, 0, 0]
+                D[a, 2, 2] = dtt
+            trD = D[a, 0, 0] + D[a, 1, 1] + D[a, 2, 2]
+            drho[a] = -rho[a] * trD
+            if corrected:
+                g = np.empty((3, 2))
+                for k in range(3):
+                    for b in range(2):
+                        g[k, b] = Gs[a, k, 0] * inv[0, b] + Gs[a, k, 1] * inv[1, b]
+                dv[a, 0] = (g[0, 0] + g[2, 1]) / rho[a] + Fv[a, 0]
+                dv[a, 1] = (g[2, 0] + g[1, 1]) / rho[a] + Fv[a, 1]
+                sd = 0.0
+                for k in range(3):
+                    for b in range(3):
+                        sd += sig[a, k, b] * D[a, k, b]
+                de[a] = sd / rho[a] + ev[a]
+            else:
+                dv[a, 0] = Fs[a, 0] + Fv[a, 0]
+                dv[a, 1] = Fs[a, 1] + Fv[a, 1]
+                de[a] = es[a] + ev[a]
+            if axi:
+                dv[a, 0] += (sig[a, 0, 0] - sig[a, 2, 2]) / (rho[a] * r_eff)
+                dv[a, 1] += sig[a, 0, 1] / (rho[a] * r_eff)
+                if not corrected:
+                    de[a] += sig[a, 2, 2] * D[a, 2, 2] / rho[a]
+        return D, Wsp, L, drho, dv, de, bad
+
     HAVE_NUMBA = True
 except ImportError:  # pragma: no cover
     HAVE_NUMBA = False
@@ -905,6 +991,52 @@ def _in_plane(sig: Array) -> Array:
     return np.stack([sig[:, 0, 0], sig[:, 1, 1], sig[:, 0, 1]], axis=1)
 
 
+def _finish_numpy(S: _PairSums, x: Array, v: Array, h: Array, rho: Array, sig: Array,
+                  axi: bool, opt: SPHOptions, corrected: bool):
+    """Steps 3-4 of :func:`compute_rates` (the readable reference of the compiled loop)."""
+    n = x.shape[0]
+    r_eff = np.maximum(x[:, 0], opt.r_min_factor * h) if axi else None
+    A_inv, bad = correction_inverse(S.A, opt.cond_tol)
+    L = apply_correction(S.Gv, A_inv)
+    D = np.zeros((n, 3, 3))
+    Wsp = np.zeros((n, 3, 3))
+    D[:, :2, :2] = 0.5 * (L + L.transpose(0, 2, 1))
+    Wsp[:, :2, :2] = 0.5 * (L - L.transpose(0, 2, 1))
+    if axi:
+        D[:, 2, 2] = v[:, 0] / r_eff
+        if opt.axis_blend > 0.0:
+            # Within axis_blend·h of the axis, v_r/r is noise over a small r, while on the
+            # axis D_θθ = ∂v_r/∂r exactly: blend linearly to D_rr so hoop and radial rates
+            # stay consistent there (otherwise σ_rr − σ_θθ drives rings off the axis).
+            wgt = np.minimum(x[:, 0] / (opt.axis_blend * h), 1.0)
+            D[:, 2, 2] = wgt * D[:, 2, 2] + (1.0 - wgt) * D[:, 0, 0]
+    trD = D[:, 0, 0] + D[:, 1, 1] + D[:, 2, 2]
+    drho = -rho * trD
+    # momentum
+    if corrected:
+        gs = apply_correction(S.Gs, A_inv)  # (n, 3, 2): ∂(σrr, σzz, σrz)/∂(r, z)
+        div = np.stack([gs[:, 0, 0] + gs[:, 2, 1], gs[:, 2, 0] + gs[:, 1, 1]], axis=1)
+        dv = div / rho[:, None] + S.Fv
+        de = np.einsum("nij,nij->n", sig, D) / rho + S.ev
+    else:
+        dv = S.Fs + S.Fv
+        de = S.es + S.ev
+    if axi:
+        dv[:, 0] += (sig[:, 0, 0] - sig[:, 2, 2]) / (rho * r_eff)
+        dv[:, 1] += sig[:, 0, 1] / (rho * r_eff)
+        if not corrected:
+            de += sig[:, 2, 2] * D[:, 2, 2] / rho  # the hoop rate the stress sees
+    return D, Wsp, L, drho, dv, de, bad
+
+
+def _finish_numba(S: _PairSums, x: Array, v: Array, h: Array, rho: Array, sig: Array,
+                  axi: bool, opt: SPHOptions, corrected: bool):
+    """Steps 3-4 of :func:`compute_rates`, one compiled loop over the particles."""
+    return _finish_loop(S.A, S.Gv, S.Gs, S.Fs, S.Fv, S.es, S.ev, x, np.ascontiguousarray(v),
+                        h, rho, np.ascontiguousarray(sig), axi, float(opt.r_min_factor),
+                        float(opt.axis_blend), float(opt.cond_tol), corrected)
+
+
 def compute_rates(particles: ParticleSet, mode: GeometryMode,
                   options: SPHOptions | None = None, ghosts: GhostSet | None = None,
                   search: NeighbourSearch | None = None) -> Rates:
@@ -948,7 +1080,6 @@ def compute_rates(particles: ParticleSet, mode: GeometryMode,
     rebuilt = search.update(x, h, mode, xg, hg, None if g is None else g.ids)
     # extended arrays
     t1 = time.perf_counter()
-    r_eff = np.maximum(x[:, 0], opt.r_min_factor * h) if axi else None
     V = planar_volume(particles.m, rho, x, mode, opt.r_min_factor * h)
     sig = particles.cauchy()
     s3 = _in_plane(sig)
@@ -989,37 +1120,8 @@ def compute_rates(particles: ParticleSet, mode: GeometryMode,
                 opt.beta, opt.eps_visc, corrected, art, wq0,
                 particles.m if ng else None, n + search.mirror_real.shape[0])
     t4 = time.perf_counter()
-    # corrected velocity gradient, D, W
-    A_inv, bad = correction_inverse(S.A, opt.cond_tol)
-    L = apply_correction(S.Gv, A_inv)
-    D = np.zeros((n, 3, 3))
-    Wsp = np.zeros((n, 3, 3))
-    D[:, :2, :2] = 0.5 * (L + L.transpose(0, 2, 1))
-    Wsp[:, :2, :2] = 0.5 * (L - L.transpose(0, 2, 1))
-    if axi:
-        D[:, 2, 2] = v[:, 0] / r_eff
-        if opt.axis_blend > 0.0:
-            # Within axis_blend·h of the axis, v_r/r is noise over a small r, while on the
-            # axis D_θθ = ∂v_r/∂r exactly: blend linearly to D_rr so hoop and radial rates
-            # stay consistent there (otherwise σ_rr − σ_θθ drives rings off the axis).
-            wgt = np.minimum(x[:, 0] / (opt.axis_blend * h), 1.0)
-            D[:, 2, 2] = wgt * D[:, 2, 2] + (1.0 - wgt) * D[:, 0, 0]
-    trD = D[:, 0, 0] + D[:, 1, 1] + D[:, 2, 2]
-    drho = -rho * trD
-    # momentum
-    if corrected:
-        gs = apply_correction(S.Gs, A_inv)  # (n, 3, 2): ∂(σrr, σzz, σrz)/∂(r, z)
-        div = np.stack([gs[:, 0, 0] + gs[:, 2, 1], gs[:, 2, 0] + gs[:, 1, 1]], axis=1)
-        dv = div / rho[:, None] + S.Fv
-        de = np.einsum("nij,nij->n", sig, D) / rho + S.ev
-    else:
-        dv = S.Fs + S.Fv
-        de = S.es + S.ev
-    if axi:
-        dv[:, 0] += (sig[:, 0, 0] - sig[:, 2, 2]) / (rho * r_eff)
-        dv[:, 1] += sig[:, 0, 1] / (rho * r_eff)
-        if not corrected:
-            de += sig[:, 2, 2] * D[:, 2, 2] / rho  # the hoop rate the stress sees
+    corrected_vg = _finish_numba if opt.backend == "numba" and HAVE_NUMBA else _finish_numpy
+    D, Wsp, L, drho, dv, de, bad = corrected_vg(S, x, v, h, rho, sig, axi, opt, corrected)
     t5 = time.perf_counter()
     timings = {"neighbours": (t1 - t0) + (t3 - t2), "extend": t2 - t1, "pair_sums": t4 - t3,
                "finish": t5 - t4, "total": t5 - t0}
