@@ -126,7 +126,8 @@ def _inv_mass(m: float) -> float:
 
 
 @numba.njit(cache=True)
-def _slide_line_kernel(xs, vs, ms, xm, vm, mm, slave, seg_nodes, segment, energy, approaching):
+def _slide_line_kernel(xs, vs, ms, xm, vm, mm, slave, seg_nodes, segment, energy, approaching,
+                       dt):
     """Sequential Gauss–Seidel pass over the pairs, in place (see :func:`slide_line_apply`).
 
     Returns:
@@ -161,10 +162,35 @@ def _slide_line_kernel(xs, vs, ms, xm, vm, mm, slave, seg_nodes, segment, energy
         w = fi + c1 * f1 + c2 * f2  # 1/m_i + (1 − ξ)²/m₁ + ξ²/m₂
         if not w > 0.0:  # immovable slave against an immovable (weighted) master
             return k
-        # Velocity: impulse exchange, only when approaching.
         vni = vs[i, 0] * nx + vs[i, 1] * ny
         vn1 = vm[a, 0] * nx + vm[a, 1] * ny
         vn2 = vm[b, 0] * nx + vm[b, 1] * ny
+        if dt > 0.0:
+            # Predictor form: eq. (3)'s velocity solution for a penetrating, approaching pair,
+            # and the points moved by dt times their velocity change, so x = xⁿ + dt v stays
+            # true: the overlap stops growing (it is what it was at xⁿ, ~0 for a pair that
+            # touched then). An overlap that was there at xⁿ (a surface newly exposed by
+            # erosion) is left, not pushed out in one step.
+            g = c1 * vn1 + c2 * vn2 - vni
+            if d < 0.0 and g > 0.0:
+                q = g / w
+                du, d1, d2 = fi * q, -f1 * q, -f2 * q
+                vs[i, 0] += du * nx
+                vs[i, 1] += du * ny
+                vm[a, 0] += d1 * nx
+                vm[a, 1] += d1 * ny
+                vm[b, 0] += d2 * nx
+                vm[b, 1] += d2 * ny
+                xs[i, 0] += du * dt * nx
+                xs[i, 1] += du * dt * ny
+                xm[a, 0] += d1 * dt * nx
+                xm[a, 1] += d1 * dt * ny
+                xm[b, 0] += d2 * dt * nx
+                xm[b, 1] += d2 * dt * ny
+                energy[k] = 0.5 * g * q
+                approaching[k] = True
+            continue
+        # Velocity: impulse exchange, only when approaching.
         g = c1 * vn1 + c2 * vn2 - vni
         if g > 0.0:
             q = g / w
@@ -206,7 +232,8 @@ def _check_masses(ms: Array, mm: Array, slave: IntArray, n1: IntArray, n2: IntAr
 
 def slide_line_apply(xs: Array, vs: Array, ms: Array, xm: Array, vm: Array, mm: Array,
                      slave: npt.ArrayLike, seg_nodes: npt.ArrayLike,
-                     segment: npt.ArrayLike) -> tuple[Array, BoolArray]:
+                     segment: npt.ArrayLike, dt: float | None = None
+                     ) -> tuple[Array, BoolArray]:
     """Apply the slide-line correction (eq. 3) to indexed pairs, IN PLACE.
 
     Pairs may share slave points and master nodes: they are processed sequentially in the
@@ -230,6 +257,11 @@ def slide_line_apply(xs: Array, vs: Array, ms: Array, xm: Array, vm: Array, mm: 
         slave: (K,) slave index of each pair.
         seg_nodes: (S, 2) master segments, node 1 → node 2, master body on the left.
         segment: (K,) segment index of each pair.
+        dt: if given (s), the predictor form for points at x^{n+1} = xⁿ + dt v^{n+½}: a
+            penetrating, approaching pair gets eq. (3)'s velocity solution and the points are
+            moved by dt times their velocity change, so positions and velocities stay
+            consistent (a position jump alone compresses cells without work and creates
+            energy); the overlap is then what it was at xⁿ. Energy: as without ``dt``.
 
     Returns:
         ``(energy, approaching)``: (K,) kinetic energy removed by each pair, J (≥ 0, book it
@@ -252,7 +284,7 @@ def slide_line_apply(xs: Array, vs: Array, ms: Array, xm: Array, vm: Array, mm: 
     n1, n2 = seg_nodes[segment, 0], seg_nodes[segment, 1]
     _check_masses(ms, mm, slave, n1, n2, xs, xm)
     status = _slide_line_kernel(xs, vs, ms, xm, vm, mm, slave, seg_nodes, segment, energy,
-                                approaching)
+                                approaching, 0.0 if dt is None else float(dt))
     if status != _OK:
         k = status
         raise ValueError(
@@ -601,19 +633,21 @@ def boundary_segments(cells: npt.ArrayLike, active: npt.ArrayLike | None = None,
 # --------------------------------------------------------------------------------------------
 
 
-def gather_active_cells(fe) -> tuple[IntArray, Array]:
-    """Collective. Global node ids (n, 3) and positions (n, 3, 2) of all active cells."""
-    sel = fe.active
+def gather_active_cells(fe, cells: BoolArray | None = None) -> tuple[IntArray, Array]:
+    """Collective. Global node ids (n, 3) and positions (n, 3, 2) of all active cells (or
+    of the cells in the mask ``cells``)."""
+    sel = fe.active if cells is None else cells
     parts = allgather(fe.comm, (fe.global_node[fe.cells[sel]], fe.x[fe.cells[sel]]))
     gid = np.concatenate([p[0] for p in parts]).astype(np.int64)
     xy = np.concatenate([p[1] for p in parts])
     return gid, xy
 
 
-def global_boundary_segments(fe) -> IntArray:
+def global_boundary_segments(fe, cells: BoolArray | None = None) -> IntArray:
     """Collective. Oriented boundary segments (global node id pairs, outward normal on the
-    right of a → b) of the active FE region over all ranks."""
-    gid, xy = gather_active_cells(fe)
+    right of a → b) of the active FE region over all ranks (or of the region of the cells
+    in the mask ``cells``)."""
+    gid, xy = gather_active_cells(fe, cells)
     if gid.shape[0] == 0:
         return np.zeros((0, 2), dtype=np.int64)
     uniq, inv = np.unique(gid.ravel(), return_inverse=True)

@@ -203,6 +203,15 @@ class Simulation:
             float(self.fe.area0.min(initial=math.inf)), op=MPI.MIN))
         self._segments = None
         self._segments_version = 0
+        # Slide lines between FE bodies (ALGORITHM.md §5.2): only with two bodies or more.
+        node_body = np.full(self.fe.n_nodes, -1, dtype=np.int64)
+        node_body[self.fe.cells] = self.fe.body[:, None]
+        self._node_body = node_body
+        self._body_contact = (settings.method in ("fe", "coupled")
+                              and len(self.fe.body_tags) > 1)
+        self._body_surface, self._body_surface_key = None, None
+        self._contact_gids = np.zeros(0, dtype=np.int64)  # nodes in body contact this step
+        self.body_contact_pairs = 0
         self._slide_pairs = VerletPairs()  # particle–segment candidates of the slide lines
         self._cell_pairs = VerletPairs()  # particle–cell candidates for "inside a cell"
         self.conversions = 0
@@ -216,7 +225,8 @@ class Simulation:
         # Energy booked outside the bodies' kinetic + internal energy, J. FE terms are
         # rank-local (summed on demand); particle terms are replicated on every rank.
         # Every key exists on every rank from the start: reductions run over a fixed list.
-        self.booked = {"contact": 0.0, "eroded_kinetic": 0.0, "eroded_internal": 0.0}
+        self.booked = {"contact": 0.0, "eroded_kinetic": 0.0, "eroded_internal": 0.0,
+                       "body_contact": 0.0}
         self.booked_particles = defaultdict(float)  # particle_contact, conversion
         self.eroded_mass = 0.0
         self.eroded_momentum = np.zeros(2)
@@ -428,6 +438,8 @@ class Simulation:
         dt_avg = 0.5 * dt if self.n == 0 else 0.5 * (self.dt_prev + dt)
         record = self.t >= self._next_history
         fe_v = self._fe_predict(dt, dt_avg) if self._fe_on else None
+        if self._body_contact and self._fe_on:
+            self._body_contacts(dt, fe_v[0])
         p_v = self._sph_predict(dt, dt_avg) if self.particles.n else None
         if self._coupled and self.particles.n and self._fe_on:
             self._slide_lines()
@@ -565,6 +577,8 @@ class Simulation:
         idx = np.arange(fe.n_nodes) if nodes is None else np.unique(nodes)
         x = fe.x[idx]
         on = self._converted_nodes[idx].copy()
+        if self._contact_gids.size:  # touching another body
+            on |= np.isin(fe.global_node[idx], self._contact_gids)
         for w in self.walls:
             on |= (x - np.asarray(w.point)) @ np.asarray(w.normal) <= self._wall_tol
         if P.n:
@@ -697,6 +711,78 @@ class Simulation:
             fe.v[fe.fixed] = 0.0
             self.booked_particles["slide_line"] += float(energy.sum())
             self.slide_line_pairs += int(sl.size)
+
+    def _body_surface_segments(self):
+        """Collective. The contact surface between FE bodies: boundary segments of the
+        active, not failed cells (a failed cell leaves the sliding surfaces, §6), without
+        the symmetry axis; with the body of each gathered node. Kept while the numbers of
+        active and failed cells stay the same."""
+        fe = self.fe
+        alive = fe.active & ~fe.failed
+        key = tuple(self.comm.allreduce(np.array([int(fe.active.sum()), int(alive.sum())])))
+        if self._body_surface is not None and key == self._body_surface_key:
+            return self._body_surface
+        seg_gid = global_boundary_segments(fe, alive)
+        gids = np.unique(seg_gid)
+        mine = owned_nodes_among(fe, gids)
+        seg = np.searchsorted(gids, seg_gid).reshape(-1, 2)
+        parts = self.comm.allgather((fe.global_node[mine], self._node_body[mine]))
+        g = np.concatenate([p[0] for p in parts]).astype(np.int64)
+        body = np.empty(gids.size, dtype=np.int64)
+        body[np.searchsorted(gids, g)] = np.concatenate([p[1] for p in parts])
+        if self.mode == "axisymmetric" and seg.shape[0]:
+            x = gather_nodes(fe, gids, mine).x
+            on_axis = np.abs(x[:, 0]) <= self._wall_tol
+            seg = seg[~(on_axis[seg[:, 0]] & on_axis[seg[:, 1]])]
+        self._body_surface = (gids, mine, seg, body)
+        self._body_surface_key = key
+        return self._body_surface
+
+    def _body_contacts(self, dt: float, v_old: np.ndarray) -> None:
+        """Collective. Slide lines between FE bodies (ALGORITHM.md §5.2, eq. 3): boundary nodes
+        of each body that penetrated a boundary segment of another body at x^{n+1} get the
+        momentum-conserving velocity and position correction (both passes: projectile nodes
+        on target segments, then target nodes on projectile segments). Nodes are gathered
+        and corrected identically on every rank; the energy removed is booked."""
+        fe = self.fe
+        with self.timers("body_contact"):
+            gids, mine, seg, body = self._body_surface_segments()
+            self._contact_gids = np.zeros(0, dtype=np.int64)
+            if seg.shape[0] == 0:
+                return
+            nodes = gather_nodes(fe, gids, mine)
+            x, v, m = nodes.x.copy(), nodes.v.copy(), nodes.m
+            seg_body = body[seg[:, 0]]
+            touched, pairs = [], 0
+            for a in np.unique(body):
+                slaves = np.flatnonzero(body == a)
+                for b in np.unique(seg_body):
+                    if b == a:
+                        continue
+                    sb = seg[seg_body == b]
+                    hits = find_contacts(x[slaves], sb, x)
+                    if hits.slave.size == 0:
+                        continue
+                    sl = slaves[hits.slave]
+                    slide_line_apply(x, v, m, x, v, m, sl, sb, hits.segment, dt=dt)
+                    pairs += int(sl.size)
+                    touched += [sl, sb[hits.segment].ravel()]
+            if not touched:
+                return
+            held = fe.x[fe.fixed]  # a held component (axis: r = 0) keeps its position too
+            v_pred = fe.v.copy()
+            scatter_nodes(fe, nodes, x, v)
+            fe.v[fe.fixed] = 0.0
+            fe.x[fe.fixed] = held
+            # Booked: the work of the contact impulses on the time-centred velocity,
+            # −Σ m Δv·(v^{n−½} + v^{n+½})/2, the form the central-difference energy balance
+            # sees (the kinetic energy the correction removes from v^{n+½} alone is not).
+            o = fe.owned_nodes()
+            dv = fe.v[o] - v_pred[o]
+            self.booked["body_contact"] -= float(
+                (fe.mass[o, None] * dv * 0.5 * (v_old[o] + fe.v[o])).sum())
+            self.body_contact_pairs += pairs
+            self._contact_gids = gids[np.unique(np.concatenate(touched))]
 
     def _particles_in_cells(self) -> np.ndarray:
         """Collective. Whether each particle's centre lies inside an active FE cell (of any
