@@ -83,3 +83,45 @@ def taylor_measures(edges: Array, wall_z: float, L0: float, foot_band: float | N
     D = 2.0 * float(outline_radius(edges, samples, points, point_radius).mean())
     W = 2.0 * float(outline_radius(edges, [wall_z + 0.2 * L0], points, point_radius)[0])
     return {"L": top - wall_z, "D": D, "W": W}
+
+
+def rod_target_measures(sim, rod_body: int = 0, target_top: float = 0.0) -> dict[str, float]:
+    """Collective. The rod's tip and rear and the penetration of a rod-on-target run.
+
+    The rod is its material points: nodes of its active, not failed cells and its particles.
+    Tip = lowest point, rear = highest (z = x[1]); penetration depth = target_top − tip z
+    (m, > 0 below the target's original surface); the tip and rear velocities are those of
+    the points found (m/s, z component).
+
+    Returns:
+        ``{"tip_z", "rear_z", "rod_length", "penetration", "tip_velocity", "rear_velocity"}``;
+        NaN where the rod has no point left.
+    """
+    from mpi4py import MPI
+
+    fe, P = sim.fe, sim.particles
+    cells = fe.cells[fe.active & ~fe.failed & (fe.body == rod_body)]
+    nodes = np.unique(cells)
+    x = fe.x[nodes]
+    v = fe.v[nodes]
+    if P.n and rod_body in set(np.unique(P.body).tolist()):
+        mine = P.body == rod_body
+        if fe.comm.rank == 0:  # particles are replicated: count them once
+            x = np.concatenate([x, P.x[mine]])
+            v = np.concatenate([v, P.v[mine]])
+    lo = (float(x[:, 1].min()), float(v[x[:, 1].argmin(), 1])) if x.shape[0] else (np.inf, 0.0)
+    hi = (float(x[:, 1].max()), float(v[x[:, 1].argmax(), 1])) if x.shape[0] else (-np.inf, 0.0)
+    comm = fe.comm
+    tip = comm.allreduce(lo[0], op=MPI.MIN)
+    rear = comm.allreduce(hi[0], op=MPI.MAX)
+    if not np.isfinite(tip):
+        nan = float("nan")
+        return {"tip_z": nan, "rear_z": nan, "rod_length": nan, "penetration": nan,
+                "tip_velocity": nan, "rear_velocity": nan}
+    # The velocity of the rank holding the extreme point (lowest rank on a tie).
+    v_tip = comm.bcast(lo[1], root=comm.allreduce(comm.rank if lo[0] == tip else comm.size,
+                                                  op=MPI.MIN))
+    v_rear = comm.bcast(hi[1], root=comm.allreduce(comm.rank if hi[0] == rear else comm.size,
+                                                   op=MPI.MIN))
+    return {"tip_z": tip, "rear_z": rear, "rod_length": rear - tip,
+            "penetration": target_top - tip, "tip_velocity": v_tip, "rear_velocity": v_rear}

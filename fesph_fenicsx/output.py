@@ -378,7 +378,7 @@ def _colors(body: np.ndarray, body_colors: Mapping[int, tuple[str, str]] | None,
 
 def _gather_plot_data(fe, particles) -> dict[str, np.ndarray] | None:
     """Collective. Active cell triangles, bodies and particles of all ranks, on rank 0."""
-    act = fe.active
+    act = fe.active & ~fe.failed  # a failed cell is not drawn (ALGORITHM.md §6)
     local = {"tri": fe.x[fe.cells[act]].reshape(-1, 3, 2), "tri_body": fe.body[act],
              "px": np.zeros((0, 2)), "ph": np.zeros(0), "p_body": np.zeros(0, np.int64)}
     if particles is not None and len(particles):
@@ -386,6 +386,33 @@ def _gather_plot_data(fe, particles) -> dict[str, np.ndarray] | None:
         local["ph"] = np.asarray(particles.h, dtype=np.float64)
         local["p_body"] = np.asarray(particles.body, dtype=np.int64)
     return _gather_concat(fe.comm, local)
+
+
+class _FigureState:
+    """What :func:`plot_deformation` reads of an FESolid or a ParticleSet, copied."""
+
+    def __init__(self, **fields):
+        self.__dict__.update(fields)
+
+    def __len__(self) -> int:
+        return int(self.x.shape[0])
+
+
+def snapshot(fe, particles=None):
+    """The state the figures draw, copied now to be drawn later (e.g. a side-by-side panel
+    of several runs at one time). Returns ``(fe_state, particles_state or None)``, which
+    :func:`plot_deformation` and :func:`save_comparison_png` take in place of the live
+    objects (every rank keeps its own part, as with the live objects)."""
+    # The mesh is kept alive with the copy: its communicator is freed with it.
+    fs = _FigureState(comm=fe.comm, x=fe.x.copy(), cells=fe.cells, active=fe.active.copy(),
+                      failed=fe.failed.copy(), body=fe.body, axisymmetric=fe.axisymmetric,
+                      mesh=fe.scene.msh)
+    ps = None
+    if particles is not None and len(particles):
+        ps = _FigureState(x=np.array(particles.x, dtype=np.float64),
+                          h=np.array(particles.h, dtype=np.float64),
+                          body=np.array(particles.body, dtype=np.int64))
+    return fs, ps
 
 
 def plot_deformation(ax, fe, particles=None, body_colors: Mapping[int, tuple[str, str]] | None

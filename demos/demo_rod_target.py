@@ -1,0 +1,144 @@
+# # A tungsten rod into a steel target (Wang, Wang & Bian 2007, §4.2 and §4.3)
+#
+# A tungsten-alloy rod (L = 20 mm, D = 10 mm) hits a steel target, axisymmetric (x[0] = r,
+# x[1] = z, the target's surface is z = 0):
+#
+# - `--case plate` (§4.2): a 10 mm plate at 1.5 km/s, figures at 3 and 10 µs. The paper runs
+#   it with FE (erosion, 2 048 triangles), SPH (1 024 particles) and coupled (800 triangles):
+#   the defaults below give exactly those counts.
+# - `--case half_space` (§4.3): a thick ("semi-infinite") block at 4 km/s, figures at 5, 10
+#   and 20 µs, SPH against coupled.
+#
+# Every method runs the same scene; each writes its deformation figures at the paper's times
+# (FE cells and particles in one picture, rod light, target dark), a history CSV with the
+# rod's tip, rear, length and the penetration depth, and a summary; the methods are then
+# drawn side by side at each figure time (the paper's layout).
+#
+# Run: `python3 demos/demo_rod_target.py --case plate` (see `--help`; also under `mpirun`).
+
+# +
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from mpi4py import MPI
+
+from fesph_fenicsx import Settings, Simulation
+from fesph_fenicsx.cases import rod_target_lattice, rod_target_scene
+from fesph_fenicsx.measures import rod_target_measures
+from fesph_fenicsx.output import (
+    Progress,
+    check_writable,
+    save_comparison_png,
+    save_deformation_png,
+    snapshot,
+    write_history_csv,
+)
+
+# -
+# ## Parameters (SI units)
+
+# +
+CASES = {
+    "plate": {
+        "methods": ("fe", "sph", "coupled"),
+        "figure_times": (3e-6, 10e-6),
+        # cell size (m) per method: the paper's 2 048 / 1 024 / 800 points
+        "cell_size": {"fe": 0.625e-3, "sph": 0.625e-3, "coupled": 1.0e-3},
+    },
+    "half_space": {
+        "methods": ("sph", "coupled"),
+        "figure_times": (5e-6, 10e-6, 20e-6),
+        "cell_size": {"fe": 0.3e-3, "sph": 0.45e-3, "coupled": 0.3e-3},
+    },
+}
+# -
+
+
+def run_one(comm, case: str, method: str, cell_size: float, figure_times, out_dir: Path,
+            quiet: bool) -> tuple[dict, dict]:
+    """One method: the run, its figures and history. Returns its summary and, per figure
+    time, a snapshot of what the figures draw (for the side-by-side panels)."""
+    scene = rod_target_scene(comm, case, cell_size)
+    lattice = rod_target_lattice(case, cell_size) if method == "sph" else None
+    end_time = max(figure_times)
+    sim = Simulation(scene, Settings(method=method, end_time=end_time, rest_fraction=None,
+                                     lattice=lattice),
+                     history_measures=rod_target_measures)
+    at, shots = {}, {}
+    pending = list(figure_times)
+
+    def outputs(sim: Simulation) -> None:
+        while pending and sim.t >= pending[0] * (1 - 1e-9):
+            t_fig = pending.pop(0)
+            label = f"{method}, t = {sim.t * 1e6:.1f} us"
+            save_deformation_png(out_dir / f"{method}_{t_fig * 1e6:.0f}us.png", sim.fe,
+                                 sim.output_particles(), label)
+            at[t_fig] = {"particles": sim.particles.n, **rod_target_measures(sim)}
+            shots[t_fig] = (label, *snapshot(sim.fe, sim.output_particles()))
+
+    progress = Progress(comm, end_time, enabled=False if quiet else None)
+    t0 = time.perf_counter()
+    with progress:
+        sim.run(callback=lambda s: (progress.update(s), outputs(s)))
+    wall = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
+    write_history_csv(out_dir / f"history_{method}.csv", sim.history, comm=comm)
+    summary = {
+        "method": method, "cell_size_m": cell_size,
+        "n_cells": comm.allreduce(int(sim.fe.n_cells)),
+        "n_points_at_start": (sim.particles.n if method == "sph"
+                              else comm.allreduce(int(sim.fe.n_cells))),
+        "at": {f"{t * 1e6:.0f}us": {k: (1e3 * v if k in ("tip_z", "rear_z", "rod_length",
+                                                          "penetration") else v)
+                                    for k, v in m.items()} for t, m in at.items()},
+        "steps": sim.n, "end_time_s": sim.t, "wall_time_s": wall,
+        "energy_error": sim.energy_error(), "ranks": comm.size,
+        "booked_J": {k: float(v) for k, v in sorted(sim.booked.items())},
+    }
+    if comm.rank == 0 and not quiet:
+        print(f"{case} / {method}: {wall:.1f} s, {sim.n} steps")
+        print(sim.timers.table())
+    return summary, shots
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description="tungsten rod into a steel plate or half-space")
+    p.add_argument("--case", default="plate", choices=sorted(CASES))
+    p.add_argument("--methods", nargs="+", choices=["fe", "sph", "coupled"],
+                   help="default: the paper's methods for the case")
+    p.add_argument("--cell-size", type=float, help="m, for every method (default: the "
+                   "paper's resolution per method)")
+    p.add_argument("--times", type=float, nargs="+", help="figure times, s (default: the "
+                   "paper's); the runs end at the last one")
+    p.add_argument("--out", type=Path, help="default: out_rod_<case>")
+    p.add_argument("--quiet", action="store_true", help="no progress bar or tables")
+    args = p.parse_args(argv)
+    comm = MPI.COMM_WORLD
+    case = CASES[args.case]
+    out_dir = check_writable(comm, args.out or Path(f"out_rod_{args.case}"))
+    times = tuple(sorted(args.times or case["figure_times"]))
+    methods = tuple(args.methods or case["methods"])
+
+    results, shots = {}, {}
+    for method in methods:
+        size = args.cell_size or case["cell_size"][method]
+        results[method], shots[method] = run_one(comm, args.case, method, size, times,
+                                                 out_dir, args.quiet)
+    # The methods side by side at each figure time (the paper's layout).
+    for t in times:
+        panels = [shots[m][t] for m in methods if t in shots[m]]
+        if panels:
+            save_comparison_png(out_dir / f"comparison_{t * 1e6:.0f}us.png", panels)
+    summary = {"case": args.case, "figure_times_s": list(times), "methods": results}
+    if comm.rank == 0:
+        (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+        if not args.quiet:
+            print(json.dumps(summary, indent=2))
+    return summary
+
+
+if __name__ == "__main__":
+    main()
