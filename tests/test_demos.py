@@ -123,9 +123,12 @@ def mpirun_run(tmp_path_factory) -> dict:
     if MPIRUN is None:
         pytest.skip("mpirun not found")
     out = tmp_path_factory.mktemp("demo_mpirun")
-    proc = run_demo([MPIRUN, "-n", "2", sys.executable, "-m", "mpi4py"], out)
+    # --tag-output prefixes every line with [job,rank]<stream>: who printed what.
+    proc = run_demo([MPIRUN, "--tag-output", "-n", "2", sys.executable, "-m", "mpi4py"], out)
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    return check_run(out, ranks=2)
+    summary = check_run(out, ranks=2)
+    summary["_stdout"] = proc.stdout
+    return summary
 
 
 @serial_only
@@ -136,6 +139,21 @@ def test_demo_serial(serial_run):
 @serial_only
 def test_demo_mpirun(mpirun_run):
     assert mpirun_run["ranks"] == 2
+
+
+@serial_only
+def test_demo_mpirun_prints_on_rank_0_only(mpirun_run):
+    """The timing table and the summary are printed by rank 0 alone (no progress bar either:
+    without a terminal it is off, and on other ranks it is never made)."""
+    import re
+
+    tagged = [re.match(r"\[\d+,(\d+)\]<stdout>:(.*)", ln) for ln in
+              mpirun_run["_stdout"].splitlines()]
+    by_rank = [(int(m.group(1)), m.group(2)) for m in tagged if m]
+    table = [r for r, text in by_rank if "stage" in text and "calls" in text
+             and "seconds" in text]
+    assert table == [0], f"timing-table headers by rank: {table}"
+    assert {r for r, text in by_rank if text.strip()} == {0}, "another rank printed"
 
 
 @serial_only
