@@ -11,8 +11,9 @@
 #
 # Every method runs the same scene; each writes its deformation figures at the paper's times
 # (FE cells and particles in one picture, rod light, target dark), a history CSV with the
-# rod's tip, rear, length and the penetration depth, and a summary; the methods are then
-# drawn side by side at each figure time (the paper's layout).
+# rod's tip, rear, length and the penetration depth, a ParaView series (OUT/paraview_<method>/)
+# and a summary; the methods are then drawn side by side at each figure time (the paper's
+# layout).
 #
 # Run: `python3 demos/demo_rod_target.py --case plate` (see `--help`; also under `mpirun`).
 
@@ -30,6 +31,7 @@ from fesph_fenicsx import Settings, Simulation
 from fesph_fenicsx.cases import rod_target_lattice, rod_target_scene
 from fesph_fenicsx.measures import rod_target_measures
 from fesph_fenicsx.output import (
+    ParaViewWriter,
     Progress,
     check_writable,
     save_comparison_png,
@@ -59,7 +61,7 @@ CASES = {
 
 
 def run_one(comm, case: str, method: str, cell_size: float, figure_times, out_dir: Path,
-            quiet: bool) -> tuple[dict, dict]:
+            quiet: bool, n_paraview: int) -> tuple[dict, dict]:
     """One method: the run, its figures and history. Returns its summary and, per figure
     time, a snapshot of what the figures draw (for the side-by-side panels)."""
     scene = rod_target_scene(comm, case, cell_size)
@@ -70,8 +72,17 @@ def run_one(comm, case: str, method: str, cell_size: float, figure_times, out_di
                      history_measures=rod_target_measures)
     at, shots = {}, {}
     pending = list(figure_times)
+    writer = None
+    if n_paraview:  # one series per method: OUT/paraview_<method>/fe.xdmf, particles.xdmf
+        writer = ParaViewWriter(comm, out_dir / f"paraview_{method}", sim.fe,
+                                sim.output_particles())
+    pv = {"next": 0.0, "dt": end_time / n_paraview if n_paraview else None}
 
     def outputs(sim: Simulation) -> None:
+        if writer is not None and sim.t >= pv["next"] * (1 - 1e-9):
+            writer.particles = sim.output_particles()
+            writer.write(sim.t)
+            pv["next"] += pv["dt"]
         while pending and sim.t >= pending[0] * (1 - 1e-9):
             t_fig = pending.pop(0)
             label = f"{method}, t = {sim.t * 1e6:.1f} us"
@@ -85,6 +96,8 @@ def run_one(comm, case: str, method: str, cell_size: float, figure_times, out_di
     with progress:
         sim.run(callback=lambda s: (progress.update(s), outputs(s)))
     wall = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
+    if writer is not None:
+        writer.close()
     write_history_csv(out_dir / f"history_{method}.csv", sim.history, comm=comm)
     summary = {
         "method": method, "cell_size_m": cell_size,
@@ -114,6 +127,8 @@ def main(argv=None) -> dict:
     p.add_argument("--times", type=float, nargs="+", help="figure times, s (default: the "
                    "paper's); the runs end at the last one")
     p.add_argument("--out", type=Path, help="default: out_rod_<case>")
+    p.add_argument("--paraview", type=int, default=10,
+                   help="ParaView outputs per method over the run (0: none)")
     p.add_argument("--quiet", action="store_true", help="no progress bar or tables")
     args = p.parse_args(argv)
     comm = MPI.COMM_WORLD
@@ -126,7 +141,7 @@ def main(argv=None) -> dict:
     for method in methods:
         size = args.cell_size or case["cell_size"][method]
         results[method], shots[method] = run_one(comm, args.case, method, size, times,
-                                                 out_dir, args.quiet)
+                                                 out_dir, args.quiet, args.paraview)
     # The methods side by side at each figure time (the paper's layout).
     for t in times:
         panels = [shots[m][t] for m in methods if t in shots[m]]

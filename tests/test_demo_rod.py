@@ -91,6 +91,10 @@ def test_summary_and_histories(plate_run):
             assert drift < (1e-9 if method == "fe" else 0.1), (method, drift)
     if COMM.rank == 0:
         assert json.loads((out / "summary.json").read_text()) == summary
+        for method in summary["methods"]:  # a ParaView series per method
+            pv = out / f"paraview_{method}"
+            assert (pv / "fe.xdmf").stat().st_size > 0, method
+            assert (pv / "particles.xdmf").is_file() == (method != "fe"), method
 
 
 def test_figures_show_each_discretisation(plate_run):
