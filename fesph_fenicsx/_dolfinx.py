@@ -64,6 +64,12 @@ def geometry_dofs(msh) -> npt.NDArray[np.int32]:
     return _rows(msh.geometry.dofmap, 3)
 
 
+def input_node_index(msh) -> npt.NDArray[np.int64]:
+    """The index each local geometry node had in the mesh given to DOLFINx (e.g. gmsh's
+    node order): the same on any number of ranks."""
+    return np.asarray(msh.geometry.input_global_indices, dtype=np.int64)
+
+
 def cell_vertices(msh) -> npt.NDArray[np.int32]:
     tdim = msh.topology.dim
     msh.topology.create_connectivity(tdim, 0)

@@ -719,10 +719,11 @@ class GhostSearch:
     At a build it keeps the active cells whose centroid lies within
     R = (1 + skin) κ (max h_particle + max h_cell)/2 of a particle. The list is reused while
     2 d_max + κ (max h_particle + max h_cell)/2 ≤ R, d_max the largest displacement of a
-    particle or candidate centroid since the build: then every cell that is now in a
-    particle's support was a candidate. It is rebuilt when the particles change in number
-    or a candidate cell is deactivated. Candidates outside every support have no pair in
-    the SPH sums, so they change nothing but the order of summation.
+    particle or of an FE node of this rank since the build (a centroid moves no more than
+    its nodes): then every cell that is now in a particle's support was a candidate. It is
+    rebuilt when the particles change in number or a candidate cell is deactivated.
+    Candidates outside every support have no pair in the SPH sums, so they change nothing
+    but the order of summation.
 
     The decision is rank-local (each rank keeps its own cells); :func:`fe_ghosts` is the
     collective part.
@@ -737,7 +738,7 @@ class GhostSearch:
         self._radius = -1.0
         self._n_particles = -1
         self._xp0 = np.zeros((0, 2))
-        self._xc0 = np.zeros((0, 2))
+        self._xn0 = np.zeros((0, 2))
 
     def update(self, fe, particles, h_factor: float, support: float) -> IntArray:
         """This rank's candidate cells, rebuilt if needed."""
@@ -759,19 +760,14 @@ class GhostSearch:
         d, _ = cKDTree(P.x).query(xc, distance_upper_bound=self._radius)
         near = np.isfinite(d)
         self.cells = act[near]
-        self._xc0 = xc[near]
+        self._xn0 = fe.x.copy()
         self._xp0 = P.x.copy()
         self._n_particles = P.n
         self.n_builds += 1
         return self.cells
 
     def _displacement(self, fe, P) -> float:
-        d = P.x - self._xp0
-        d2 = float(np.max(np.einsum("ni,ni->n", d, d)))
-        if self.cells.size:
-            d = fe.node_mean(fe.x, self.cells) - self._xc0
-            d2 = max(d2, float(np.max(np.einsum("ni,ni->n", d, d))))
-        return math.sqrt(d2)
+        return max(_max_displacement(P.x, self._xp0), _max_displacement(fe.x, self._xn0))
 
 
 def _cell_h(fe, c: IntArray, h_factor: float) -> Array:

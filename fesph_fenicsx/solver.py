@@ -726,15 +726,23 @@ class Simulation:
         gids = np.unique(seg_gid)
         mine = owned_nodes_among(fe, gids)
         seg = np.searchsorted(gids, seg_gid).reshape(-1, 2)
-        parts = self.comm.allgather((fe.global_node[mine], self._node_body[mine]))
+        parts = self.comm.allgather((fe.global_node[mine], self._node_body[mine],
+                                     fe.input_node[mine]))
         g = np.concatenate([p[0] for p in parts]).astype(np.int64)
+        pos = np.searchsorted(gids, g)
         body = np.empty(gids.size, dtype=np.int64)
-        body[np.searchsorted(gids, g)] = np.concatenate([p[1] for p in parts])
+        body[pos] = np.concatenate([p[1] for p in parts])
+        order_key = np.empty(gids.size, dtype=np.int64)
+        order_key[pos] = np.concatenate([p[2] for p in parts])
         if self.mode == "axisymmetric" and seg.shape[0]:
             x = gather_nodes(fe, gids, mine).x
             on_axis = np.abs(x[:, 0]) <= self._wall_tol
             seg = seg[~(on_axis[seg[:, 0]] & on_axis[seg[:, 1]])]
-        self._body_surface = (gids, mine, seg, body)
+        # The pairs are corrected one after the other (a Gauss–Seidel sweep), so their order
+        # matters: order slaves and segments by the input mesh's node numbers, which do not
+        # depend on the partition (DOLFINx's global numbers do).
+        seg = seg[np.lexsort((order_key[seg[:, 1]], order_key[seg[:, 0]]))]
+        self._body_surface = (gids, mine, seg, body, order_key)
         self._body_surface_key = key
         return self._body_surface
 
@@ -746,7 +754,7 @@ class Simulation:
         and corrected identically on every rank; the energy removed is booked."""
         fe = self.fe
         with self.timers("body_contact"):
-            gids, mine, seg, body = self._body_surface_segments()
+            gids, mine, seg, body, order_key = self._body_surface_segments()
             self._contact_gids = np.zeros(0, dtype=np.int64)
             if seg.shape[0] == 0:
                 return
@@ -756,6 +764,7 @@ class Simulation:
             touched, pairs = [], 0
             for a in np.unique(body):
                 slaves = np.flatnonzero(body == a)
+                slaves = slaves[np.argsort(order_key[slaves], kind="stable")]
                 for b in np.unique(seg_body):
                     if b == a:
                         continue
@@ -797,7 +806,9 @@ class Simulation:
                                               key=self._segments_version)
             inside = points_in_cells(P.x, fe.x, fe.cells, pt, act[cell])
         if self.comm.size > 1:
-            inside = self.comm.allreduce(inside.astype(np.uint8), op=MPI.MAX) > 0
+            flags = inside.astype(np.uint8)
+            self.comm.Allreduce(MPI.IN_PLACE, flags, op=MPI.MAX)
+            inside = flags > 0
         return inside
 
     def _check_cells(self, area) -> None:

@@ -1,0 +1,261 @@
+"""Tests of the search caches of the coupled step: VerletPairs, candidate-based contact search,
+the compiled cell helpers and the ghost-cell Verlet list (GhostSearch) in a coupled run."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from mpi4py import MPI
+from scipy.spatial import Delaunay
+
+from fesph_fenicsx import Settings, Simulation
+from fesph_fenicsx.cases import taylor_scene
+from fesph_fenicsx.conversion import points_in_triangles
+from fesph_fenicsx.interface import (
+    VerletPairs,
+    _cell_h,
+    cell_centroids,
+    contact_search_radius,
+    find_contacts,
+    points_in_cells,
+    segment_geometry,
+)
+from fesph_fenicsx.sph import SPHOptions
+
+SEED = 20240611
+
+
+def pair_set(a, b) -> set[tuple[int, int]]:
+    return set(zip(np.asarray(a).tolist(), np.asarray(b).tolist()))
+
+
+def close_pairs(xa, xb, radius) -> set[tuple[int, int]]:
+    """Brute force, O(N·M): every (i, j) with |xa_i − xb_j| < radius."""
+    d = np.linalg.norm(xa[:, None, :] - xb[None, :, :], axis=2)
+    return pair_set(*np.nonzero(d < radius))
+
+
+def jiggle(rng, x, step):
+    """Every point moved by a random vector of length ≤ ``step``."""
+    ang = rng.uniform(0.0, 2.0 * np.pi, x.shape[0])
+    r = step * rng.uniform(0.0, 1.0, x.shape[0])
+    return x + r[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+
+
+# --------------------------------------------------------------------------------------------
+# VerletPairs
+# --------------------------------------------------------------------------------------------
+
+
+def test_verlet_pairs_cover_close_pairs_over_random_moves():
+    """Pairs always cover the brute-force close pairs; a build gives those within (1+skin)·R."""
+    rng = np.random.default_rng(SEED)
+    radius, skin = 0.1, 0.25
+    xa, xb = rng.uniform(0.0, 1.0, (300, 2)), rng.uniform(0.0, 1.0, (200, 2))
+    vp = VerletPairs(skin=skin)
+    builds_before = 0
+    for it in range(60):
+        xa = jiggle(rng, xa, 0.004)
+        xb = jiggle(rng, xb, 0.004)
+        if it % 17 == 16:  # now and then one point jumps far
+            xa[rng.integers(xa.shape[0])] = rng.uniform(0.0, 1.0, 2)
+        a, b = vp.pairs(xa, xb, radius)
+        assert a.dtype == np.int64 and b.dtype == np.int64
+        assert close_pairs(xa, xb, radius) <= pair_set(a, b)
+        if vp.n_builds > builds_before:  # a build: the pairs within (1 + skin)·R
+            build_r = (1.0 + skin) * radius
+            assert (close_pairs(xa, xb, build_r * (1 - 1e-9)) <= pair_set(a, b)
+                    <= close_pairs(xa, xb, build_r * (1 + 1e-9)))
+        builds_before = vp.n_builds
+    assert 1 < vp.n_builds < 30  # reused on most calls, rebuilt on some
+
+
+def test_verlet_pairs_reuse_and_rebuild_triggers():
+    """Reused for small moves; rebuilt on a far move, new key, new set size or large moved_b."""
+    rng = np.random.default_rng(SEED + 1)
+    radius, skin = 0.1, 0.25
+    xa, xb = rng.uniform(0.0, 1.0, (150, 2)), rng.uniform(0.0, 1.0, (120, 2))
+    vp = VerletPairs(skin=skin)
+    vp.pairs(xa, xb, radius, key=0)
+    assert vp.n_builds == 1
+    # Small moves: cumulative displacement of each set ≤ 10 · 0.001 = 0.01 < skin·R/2.
+    for _ in range(10):
+        xa, xb = jiggle(rng, xa, 0.001), jiggle(rng, xb, 0.001)
+        a, b = vp.pairs(xa, xb, radius, key=0)
+        assert close_pairs(xa, xb, radius) <= pair_set(a, b)
+    assert vp.n_builds == 1
+
+    far = xa.copy()
+    far[7] += 2.0 * skin * radius  # one point moves further than the skin
+    vp.pairs(far, xb, radius, key=0)
+    assert vp.n_builds == 2
+    vp.pairs(far, xb, radius, key=0)
+    assert vp.n_builds == 2
+
+    vp.pairs(far, xb, radius, key=1)  # same points, new key
+    assert vp.n_builds == 3
+
+    a, b = vp.pairs(far[:-1], xb, radius, key=1)  # set a shrinks
+    assert vp.n_builds == 4 and a.max() < far.shape[0] - 1
+    xb1 = np.concatenate([xb, xb[:1]])
+    a, b = vp.pairs(far[:-1], xb1, radius, key=1)  # set b grows
+    assert vp.n_builds == 5
+    assert close_pairs(far[:-1], xb1, radius) <= pair_set(a, b)
+
+    vp.pairs(far[:-1], xb1, radius, key=1, moved_b=0.1 * skin * radius)  # within the skin
+    assert vp.n_builds == 5
+    vp.pairs(far[:-1], xb1, radius, key=1, moved_b=1.5 * skin * radius)  # past the skin
+    assert vp.n_builds == 6
+
+    vp.pairs(far[:-1], xb1, 1.5 * radius, key=1)  # a larger radius than the build covers
+    assert vp.n_builds == 7
+
+
+def test_verlet_pairs_empty_sets_and_bad_skin():
+    """An empty point set gives no pairs, and a negative skin raises ValueError."""
+    rng = np.random.default_rng(SEED + 2)
+    x = rng.uniform(0.0, 1.0, (20, 2))
+    empty = np.zeros((0, 2))
+    vp = VerletPairs()
+    for xa, xb in ((empty, x), (x, x), (x, empty), (empty, empty)):
+        a, b = vp.pairs(xa, xb, 0.3)
+        if xa.shape[0] and xb.shape[0]:
+            assert a.size > 0
+        else:
+            assert a.size == 0 and b.size == 0
+    with pytest.raises(ValueError, match="skin"):
+        VerletPairs(skin=-0.1)
+
+
+# --------------------------------------------------------------------------------------------
+# find_contacts with candidates
+# --------------------------------------------------------------------------------------------
+
+
+def star_polygon(rng, ns=60):
+    """A random wavy closed polygon, segments counter-clockwise (body on the left)."""
+    th = np.sort(rng.uniform(0, 2 * np.pi, ns))
+    rad = 1.0 + 0.2 * rng.uniform(-1, 1, ns)
+    xn = np.stack([rad * np.cos(th), rad * np.sin(th)], axis=1)
+    seg = np.stack([np.arange(ns), np.roll(np.arange(ns), -1)], axis=1)
+    return xn, seg
+
+
+@pytest.mark.parametrize("depth", [{"depth_fraction": 0.5}, {"max_depth": 0.08}])
+def test_find_contacts_with_verlet_candidates_matches_tree_search(depth):
+    """Verlet candidates over segment midpoints give exactly the k-d tree search's Contacts."""
+    rng = np.random.default_rng(SEED + 3)
+    xn, seg = star_polygon(rng)
+    xs = rng.uniform(-1.4, 1.4, (2000, 2))
+    xi_tol = 1e-6
+    vp = VerletPairs()
+    total = 0
+    for _ in range(12):
+        xs = jiggle(rng, xs, 0.003)
+        xn = jiggle(rng, xn, 0.002)
+        length, _, _ = segment_geometry(seg, xn)
+        dmax = (np.full(seg.shape[0], depth["max_depth"]) if "max_depth" in depth
+                else depth["depth_fraction"] * length)
+        radius = contact_search_radius(length, dmax, xi_tol)
+        mid = 0.5 * (xn[seg[:, 0]] + xn[seg[:, 1]])
+        pairs = vp.pairs(xs, mid, radius)
+        ref = find_contacts(xs, seg, xn, xi_tol=xi_tol, **depth)
+        got = find_contacts(xs, seg, xn, xi_tol=xi_tol, candidates=pairs, **depth)
+        for name in ref._fields:
+            np.testing.assert_array_equal(getattr(got, name), getattr(ref, name), err_msg=name)
+        total += ref.slave.size
+    assert total > 12 * 30  # the comparison is not between empty results
+    assert vp.n_builds < 12  # and the candidate list was reused on some steps
+
+
+# --------------------------------------------------------------------------------------------
+# cell_centroids, points_in_cells
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def random_triangles():
+    """A small Delaunay mesh of random points: vertex positions (float64) and cells (int64)."""
+    rng = np.random.default_rng(SEED + 4)
+    x = np.ascontiguousarray(rng.uniform(0.0, 1.0, (40, 2)), dtype=np.float64)
+    cells = np.ascontiguousarray(Delaunay(x).simplices, dtype=np.int64)
+    return x, cells, rng
+
+
+def test_cell_centroids_and_size(random_triangles):
+    """cell_centroids: the vertex means and the largest centroid-vertex distance."""
+    x, cells, rng = random_triangles
+    for idx in (np.arange(cells.shape[0], dtype=np.int64),
+                np.sort(rng.choice(cells.shape[0], 10, replace=False)).astype(np.int64)):
+        cen, size = cell_centroids(x, cells, idx)
+        ref = x[cells[idx]].mean(axis=1)
+        np.testing.assert_allclose(cen, ref, rtol=0, atol=1e-15)
+        dist = np.linalg.norm(x[cells[idx]] - ref[:, None, :], axis=2)
+        assert size == pytest.approx(dist.max(), rel=1e-14)
+
+
+def test_points_in_cells_matches_points_in_triangles(random_triangles):
+    """points_in_cells (all pairs, or centroid candidates) agrees with points_in_triangles."""
+    x, cells, rng = random_triangles
+    edge_mid = 0.5 * (x[cells[:, 0]] + x[cells[:, 1]])
+    pts = np.ascontiguousarray(np.concatenate(
+        [rng.uniform(-0.2, 1.2, (500, 2)), x, edge_mid]), dtype=np.float64)
+    ref = points_in_triangles(pts, x[cells])
+    assert 0 < ref.sum() < pts.shape[0]
+    n_p, n_c = pts.shape[0], cells.shape[0]
+    pt = np.repeat(np.arange(n_p, dtype=np.int64), n_c)
+    cell = np.tile(np.arange(n_c, dtype=np.int64), n_p)
+    np.testing.assert_array_equal(points_in_cells(pts, x, cells, pt, cell), ref)
+
+    idx = np.arange(n_c, dtype=np.int64)
+    cen, size = cell_centroids(x, cells, idx)
+    pt, k = VerletPairs().pairs(pts, cen, size * (1.0 + 1e-9))
+    np.testing.assert_array_equal(points_in_cells(pts, x, cells, pt, idx[k]), ref)
+
+
+# --------------------------------------------------------------------------------------------
+# GhostSearch in a coupled run
+# --------------------------------------------------------------------------------------------
+
+
+def cells_in_support(fe, particles, h_factor, support, pairwise=True):
+    """Rank-local active cells whose centroid lies within κ(h_p + h_c)/2 of some particle
+    (``pairwise``), or within κ(max h_p + max h_c)/2, the reach GhostSearch bounds."""
+    act = np.flatnonzero(fe.active)
+    if act.size == 0 or particles.n == 0:
+        return np.zeros(0, dtype=np.int64)
+    xc = fe.centroid()[act]
+    hc = _cell_h(fe, act, h_factor)
+    d = np.linalg.norm(xc[:, None, :] - particles.x[None, :, :], axis=2)
+    if pairwise:
+        near = d < support * 0.5 * (hc[:, None] + particles.h[None, :])
+    else:
+        near = d < support * 0.5 * (hc.max() + particles.h.max())
+    return act[near.any(axis=1)]
+
+
+@pytest.mark.parametrize("skin", [None, 0.005])
+def test_ghost_search_covers_every_cell_in_a_particle_support(skin):
+    """In a coupled Taylor run each rank's ghost list holds its cells in any particle support."""
+    sph = SPHOptions() if skin is None else SPHOptions(skin=skin)
+    sim = Simulation(taylor_scene(MPI.COMM_WORLD, 1),
+                     Settings(method="coupled", end_time=12e-6, rest_fraction=None, sph=sph))
+    while sim.particles.n == 0:
+        sim.step()
+        assert sim.n < 400, "no conversion in the first 400 steps"
+    support, h_factor = sim.settings.sph.support, sim.settings.h_factor
+    gs = sim.ghost_search
+    # The skin-0.005 run has almost no margin: the reuse test must follow the displacement.
+    builds0, steps, needed_total = gs.n_builds, 80, 0
+    for _ in range(steps):
+        sim.step()
+        need = cells_in_support(sim.fe, sim.particles, h_factor, support)
+        reach = cells_in_support(sim.fe, sim.particles, h_factor, support, pairwise=False)
+        assert np.setdiff1d(need, gs.cells).size == 0, (sim.n, np.setdiff1d(need, gs.cells))
+        assert np.setdiff1d(reach, gs.cells).size == 0, (sim.n, np.setdiff1d(reach, gs.cells))
+        assert sim.fe.active[gs.cells].all()
+        needed_total += need.size
+    assert sim.comm.allreduce(needed_total) > 0  # some rank had cells to check
+    assert sim.particles.n > 1  # more conversions came during the checked steps
+    if skin is None:
+        assert gs.n_builds - builds0 < steps // 2  # the list was reused on most steps
