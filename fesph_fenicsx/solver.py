@@ -26,6 +26,7 @@ from .conversion import (
 )
 from .fe import FESolid
 from .interface import (
+    DEPTH_FRACTION_DEFAULT,
     GhostSearch,
     VerletPairs,
     cell_centroids,
@@ -203,6 +204,7 @@ class Simulation:
             float(self.fe.area0.min(initial=math.inf)), op=MPI.MIN))
         self._segments = None
         self._segments_version = 0
+        self._boundary_cache: dict[bool, tuple] = {}
         # Slide lines between FE bodies (ALGORITHM.md §5.2): only with two bodies or more.
         node_body = np.full(self.fe.n_nodes, -1, dtype=np.int64)
         node_body[self.fe.cells] = self.fe.body[:, None]
@@ -211,6 +213,7 @@ class Simulation:
                               and len(self.fe.body_tags) > 1)
         self._body_surface, self._body_surface_key = None, None
         self._contact_gids = np.zeros(0, dtype=np.int64)  # nodes in body contact this step
+        self._body_pairs: dict[tuple[int, int], VerletPairs] = {}  # candidates per body pair
         self.body_contact_pairs = 0
         self._slide_pairs = VerletPairs()  # particle–segment candidates of the slide lines
         self._cell_pairs = VerletPairs()  # particle–cell candidates for "inside a cell"
@@ -597,7 +600,7 @@ class Simulation:
         segments as indices into the gathered nodes. In axisymmetric mode segments on the
         symmetry axis are left out (its nodes stay on it: v_r = 0)."""
         fe = self.fe
-        seg_gid = global_boundary_segments(fe)
+        seg_gid = self._boundary_segment_gids(alive_only=False)
         gids = np.unique(seg_gid)
         mine = owned_nodes_among(fe, gids)
         seg = np.searchsorted(gids, seg_gid).reshape(-1, 2)
@@ -606,6 +609,22 @@ class Simulation:
             on_axis = np.abs(x[:, 0]) <= self._wall_tol
             seg = seg[~(on_axis[seg[:, 0]] & on_axis[seg[:, 1]])]
         return gids, mine, seg
+
+    def _boundary_segment_gids(self, alive_only: bool) -> np.ndarray:
+        """Collective. :func:`global_boundary_segments` of the active cells, or of the active
+        and not failed ones, kept until the numbers of such cells change (the particles'
+        slide lines and the body contacts share it while no cell has failed)."""
+        fe = self.fe
+        alive = fe.active & ~fe.failed
+        n_act, n_alive = (int(c) for c in self.comm.allreduce(
+            np.array([int(fe.active.sum()), int(alive.sum())])))
+        use_alive = alive_only and n_alive != n_act
+        key = (n_act, n_alive if use_alive else -1)
+        cached = self._boundary_cache.get(use_alive)
+        if cached is None or cached[0] != key:
+            cached = (key, global_boundary_segments(fe, alive if use_alive else None))
+            self._boundary_cache[use_alive] = cached
+        return cached[1]
 
     def _particle_on_wall(self, idx: np.ndarray) -> np.ndarray:
         """Whether particles ``idx`` touch a wall (their surface within round-off of it)."""
@@ -722,7 +741,7 @@ class Simulation:
         key = tuple(self.comm.allreduce(np.array([int(fe.active.sum()), int(alive.sum())])))
         if self._body_surface is not None and key == self._body_surface_key:
             return self._body_surface
-        seg_gid = global_boundary_segments(fe, alive)
+        seg_gid = self._boundary_segment_gids(alive_only=True)
         gids = np.unique(seg_gid)
         mine = owned_nodes_among(fe, gids)
         seg = np.searchsorted(gids, seg_gid).reshape(-1, 2)
@@ -769,7 +788,14 @@ class Simulation:
                     if b == a:
                         continue
                     sb = seg[seg_body == b]
-                    hits = find_contacts(x[slaves], sb, x)
+                    # Candidates from a Verlet list over the segments' midpoints, one per
+                    # (slave body, master body), kept while the surface is the same.
+                    length, _, _ = segment_geometry(sb, x)
+                    radius = contact_search_radius(length, DEPTH_FRACTION_DEFAULT * length)
+                    search = self._body_pairs.setdefault((int(a), int(b)), VerletPairs())
+                    cand = search.pairs(x[slaves], 0.5 * (x[sb[:, 0]] + x[sb[:, 1]]), radius,
+                                        key=self._body_surface_key)
+                    hits = find_contacts(x[slaves], sb, x, candidates=cand)
                     if hits.slave.size == 0:
                         continue
                     sl = slaves[hits.slave]
