@@ -103,11 +103,32 @@ def check_run(out: Path, ranks: int) -> dict:
     assert float(rows[0]["time"]) == 0.0
     assert float(rows[-1]["time"]) <= summary["end_time_s"]
 
-    assert (out / "deformation_final.png").stat().st_size > 0
+    _check_figure(out / "deformation_final.png", summary["n_particles"])
     assert not (out / "deformation_10us.png").exists()  # 10 µs is past the end time
     assert (out / "fe.xdmf").stat().st_size > 0
     assert (out / "fe.h5").stat().st_size > 0
     return summary
+
+
+def _check_figure(path: Path, n_particles: int) -> None:
+    """The bar in the FE colour; particles (if any) in the particle colour at its foot: below
+    the middle of the bar's pixel rows (the wall is at the bottom of the picture)."""
+    import matplotlib.image
+
+    from fesph_fenicsx.output import FE_COLORS, PARTICLE_COLORS
+
+    img = matplotlib.image.imread(path)[:, :, :3]
+
+    def mask(color):
+        rgb = np.array([int(color[k:k + 2], 16) / 255 for k in (1, 3, 5)])
+        return np.abs(img - rgb).max(axis=2) < 0.02
+
+    fe_rows = np.flatnonzero(mask(FE_COLORS[0]).any(axis=1))
+    assert fe_rows.size > 20, f"{path.name}: no bar in the FE colour"
+    p_rows = np.flatnonzero(mask(PARTICLE_COLORS[0]).any(axis=1))
+    assert (p_rows.size > 0) == (n_particles > 0), f"{path.name}: particles {n_particles}"
+    if p_rows.size:
+        assert p_rows.min() > 0.5 * (fe_rows.min() + fe_rows.max()), "particles not at the foot"
 
 
 @pytest.fixture(scope="module")
