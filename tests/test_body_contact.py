@@ -102,7 +102,7 @@ def deepest_overlap(sim) -> float:
     deepest = 0.0
     for b in np.unique(body):
         own = body == b
-        uniq, local = np.unique(gid[own], return_inverse=True)
+        uniq, local = np.unique(gid[own].ravel(), return_inverse=True)  # 1D on NumPy 1 and 2
         xn = np.zeros((uniq.size, 2))
         xn[local] = tri[own].reshape(-1, 2)
         seg = boundary_segments(local.reshape(-1, 3), None, xn)
