@@ -658,6 +658,41 @@ def global_boundary_segments(fe, cells: BoolArray | None = None) -> IntArray:
     return uniq[seg]
 
 
+class BoundaryTracker:
+    """Collective to build. :func:`global_boundary_segments` for any mask of cells without
+    re-gathering the mesh: the cells' oriented edges are gathered and numbered once; a call
+    gathers only the mask and counts, per edge, the masked cells that use it.
+
+    The orientation is taken from the geometry at construction (cells do not invert: an
+    inverted cell stops the run). The segments come in the same order as from
+    :func:`global_boundary_segments`: sorted by (min, max) global node id.
+    """
+
+    def __init__(self, fe):
+        self.comm = fe.comm
+        gid, xy = gather_active_cells(fe, np.ones(fe.n_cells, dtype=bool))
+        e1, e2 = xy[:, 1] - xy[:, 0], xy[:, 2] - xy[:, 0]
+        cw = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0] < 0.0
+        gid = gid.copy()
+        gid[cw] = gid[cw][:, ::-1]
+        self._edges = gid[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)  # (3 n_cells, 2), oriented
+        lo, hi = self._edges.min(axis=1), self._edges.max(axis=1)
+        key = lo * (int(hi.max(initial=0)) + 1) + hi
+        _, self._edge_id = np.unique(key, return_inverse=True)
+        self._edge_id = self._edge_id.reshape(-1)
+        self._n_edges = int(self._edge_id.max(initial=-1)) + 1
+
+    def segments(self, mask: BoolArray) -> IntArray:
+        """Collective. Oriented boundary segments (global node ids) of the region of the
+        cells in the rank-local ``mask``."""
+        sel = np.concatenate(allgather(self.comm, np.asarray(mask, dtype=bool)))
+        entries = np.flatnonzero(np.repeat(sel, 3))
+        eid = self._edge_id[entries]
+        count = np.bincount(eid, minlength=self._n_edges)
+        once = entries[count[eid] == 1]
+        return self._edges[once[np.argsort(self._edge_id[once])]]
+
+
 class GatheredNodes(NamedTuple):
     """The current state of a set of FE nodes gathered from their owners (global order)."""
 

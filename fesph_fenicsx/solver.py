@@ -27,6 +27,7 @@ from .conversion import (
 from .fe import FESolid
 from .interface import (
     DEPTH_FRACTION_DEFAULT,
+    BoundaryTracker,
     GhostSearch,
     VerletPairs,
     cell_centroids,
@@ -35,7 +36,6 @@ from .interface import (
     find_contacts,
     gather_nodes,
     ghost_reaction,
-    global_boundary_segments,
     owned_nodes_among,
     points_in_cells,
     scatter_nodes,
@@ -205,6 +205,7 @@ class Simulation:
         self._segments = None
         self._segments_version = 0
         self._boundary_cache: dict[bool, tuple] = {}
+        self._boundary: BoundaryTracker | None = None  # built on first use
         # Slide lines between FE bodies (ALGORITHM.md §5.2): only with two bodies or more.
         node_body = np.full(self.fe.n_nodes, -1, dtype=np.int64)
         node_body[self.fe.cells] = self.fe.body[:, None]
@@ -611,7 +612,7 @@ class Simulation:
         return gids, mine, seg
 
     def _boundary_segment_gids(self, alive_only: bool) -> np.ndarray:
-        """Collective. :func:`global_boundary_segments` of the active cells, or of the active
+        """Collective. The boundary segments of the active cells, or of the active
         and not failed ones, kept until the numbers of such cells change (the particles'
         slide lines and the body contacts share it while no cell has failed)."""
         fe = self.fe
@@ -622,7 +623,9 @@ class Simulation:
         key = (n_act, n_alive if use_alive else -1)
         cached = self._boundary_cache.get(use_alive)
         if cached is None or cached[0] != key:
-            cached = (key, global_boundary_segments(fe, alive if use_alive else None))
+            if self._boundary is None:
+                self._boundary = BoundaryTracker(fe)
+            cached = (key, self._boundary.segments(alive if use_alive else fe.active))
             self._boundary_cache[use_alive] = cached
         return cached[1]
 

@@ -259,3 +259,28 @@ def test_ghost_search_covers_every_cell_in_a_particle_support(skin):
     assert sim.particles.n > 1  # more conversions came during the checked steps
     if skin is None:
         assert gs.n_builds - builds0 < steps // 2  # the list was reused on most steps
+
+
+# --------------------------------------------------------------------------------------------
+# BoundaryTracker
+# --------------------------------------------------------------------------------------------
+
+
+def test_boundary_tracker_matches_a_fresh_boundary_for_random_regions():
+    """The tracker's segments for a mask equal global_boundary_segments of that mask (same
+    segments, orientation and order) on the Taylor mesh, serial and distributed; masks with
+    holes, islands and no cell at all included."""
+    from fesph_fenicsx.interface import BoundaryTracker, global_boundary_segments
+
+    fe = Simulation(taylor_scene(MPI.COMM_WORLD, 1), Settings(method="fe")).fe
+    tracker = BoundaryTracker(fe)
+    rng = np.random.default_rng(SEED + MPI.COMM_WORLD.rank)
+    for keep in (1.0, 0.97, 0.7, 0.3, 0.0):
+        mask = rng.uniform(size=fe.n_cells) < keep
+        got = tracker.segments(mask)
+        want = global_boundary_segments(fe, mask)
+        assert got.shape == want.shape and np.array_equal(got, want), keep
+    n_all = MPI.COMM_WORLD.allreduce(fe.n_cells)
+    # The whole bar: 2·(7 + 47) boundary edges of the 7 × 47 quads.
+    assert tracker.segments(np.ones(fe.n_cells, bool)).shape == (2 * (7 + 47), 2)
+    assert n_all == 658
