@@ -684,18 +684,26 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
     import numba as _nb
 
     @_nb.njit(cache=True, fastmath=False)
-    def _pair_loop(i, j, n, dx, hij, kappa, Ve, mpe, rhoe, ve, se, ce, alpha, beta, eps,
+    def _pair_loop(pi, pj, n, xe, he, kappa, Ve, mpe, rhoe, ve, se, ce, alpha, beta, eps,
                    corrected, art, wq0, mring, first_ghost, A, Gv, Gs, Fs, Fv, es, ev,
                    Fr):  # pragma: no cover
+        """The pair sums over the Verlet candidates (pi, pj); a candidate farther apart
+        than κ h_ij is skipped here (the filter of NeighbourSearch.active_pairs, same test,
+        same order). Returns the number of active pairs."""
         norm = 10.0 / (7.0 * np.pi)
-        for k in range(i.shape[0]):
-            a = i[k]
-            b = j[k]
-            x0 = dx[k, 0]
-            x1 = dx[k, 1]
+        n_active = 0
+        for k in range(pi.shape[0]):
+            a = pi[k]
+            b = pj[k]
+            x0 = xe[a, 0] - xe[b, 0]
+            x1 = xe[a, 1] - xe[b, 1]
+            hk = 0.5 * (he[a] + he[b])
             r2 = x0 * x0 + x1 * x1
+            if not r2 < (kappa * hk) ** 2:
+                continue
+            n_active += 1
             r = np.sqrt(r2)
-            h = 0.5 * kappa * hij[k]
+            h = 0.5 * kappa * hk
             q = r / h
             if q >= 2.0 or r == 0.0:
                 continue
@@ -741,7 +749,7 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
             vx = -(dv0 * x0 + dv1 * x1)
             Pi = 0.0
             if vx < 0.0:
-                mu = hij[k] * vx / (r2 + eps * hij[k] * hij[k])
+                mu = hk * vx / (r2 + eps * hk * hk)
                 Pi = (-alpha * 0.5 * (ce[a] + ce[b]) * mu + beta * mu * mu) / (
                     0.5 * (rhoe[a] + rhoe[b]))
             ra2 = rhoe[a] * rhoe[a]
@@ -786,6 +794,7 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
                 # whole pair work, so the pair's force and reaction do no unbooked work.
                 es[a] += mb * wE
                 ev[a] += mb * wV
+        return n_active
 
     @_nb.njit(cache=True)
     def _active_pairs_loop(pi, pj, xe, he, support):  # pragma: no cover
@@ -876,26 +885,28 @@ except ImportError:  # pragma: no cover
     HAVE_NUMBA = False
 
 
-def _pair_sums_numba(i: IntArray, j: IntArray, n: int, dx: Array, hij: Array, kappa: float,
+def _pair_sums_numba(pi: IntArray, pj: IntArray, n: int, xe: Array, he: Array, kappa: float,
                      Ve: Array, mpe: Array, rhoe: Array, ve: Array, se: Array, ce: Array,
                      alpha: float, beta: float, eps: float, corrected: bool,
                      art: Array | None = None, wq0: float = 0.0,
-                     mring: Array | None = None, first_ghost: int = 0) -> _PairSums:
-    """Same sums as :func:`_pair_sums_numpy`, one compiled sequential loop over pairs."""
-    if not HAVE_NUMBA:
-        return _pair_sums_numpy(i, j, n, dx, hij, kappa, Ve, mpe, rhoe, ve, se, ce,
-                                alpha, beta, eps, corrected, art, wq0, mring, first_ghost)
+                     mring: Array | None = None, first_ghost: int = 0
+                     ) -> tuple[_PairSums, int]:
+    """Same sums as :func:`_pair_sums_numpy`, one compiled sequential loop over the Verlet
+    candidates (pi, pj) that does the distance filter of
+    :meth:`NeighbourSearch.active_pairs` on the way (no pair arrays are built). Returns the
+    sums and the number of active pairs."""
     if art is None:
         art, wq0 = np.zeros((1, 3)), 0.0
     out = _PairSums(A=np.zeros((n, 2, 2)), Gv=np.zeros((n, 2, 2)), Gs=np.zeros((n, 3, 2)),
                     Fs=np.zeros((n, 2)), Fv=np.zeros((n, 2)), es=np.zeros(n), ev=np.zeros(n),
                     Fr=np.zeros((Ve.shape[0], 2)))
-    _pair_loop(i, j, n, np.ascontiguousarray(dx), hij, float(kappa), Ve, mpe, rhoe,
-               np.ascontiguousarray(ve), np.ascontiguousarray(se), ce, float(alpha),
-               float(beta), float(eps), bool(corrected), np.ascontiguousarray(art), float(wq0),
-               np.zeros(0) if mring is None else np.ascontiguousarray(mring), int(first_ghost),
-               out.A, out.Gv, out.Gs, out.Fs, out.Fv, out.es, out.ev, out.Fr)
-    return out
+    n_active = _pair_loop(
+        pi, pj, n, np.ascontiguousarray(xe), he, float(kappa), Ve, mpe, rhoe,
+        np.ascontiguousarray(ve), np.ascontiguousarray(se), ce, float(alpha), float(beta),
+        float(eps), bool(corrected), np.ascontiguousarray(art), float(wq0),
+        np.zeros(0) if mring is None else np.ascontiguousarray(mring), int(first_ghost),
+        out.A, out.Gv, out.Gs, out.Fs, out.Fv, out.es, out.ev, out.Fr)
+    return out, int(n_active)
 
 
 # --------------------------------------------------------------------------------------------
@@ -965,7 +976,8 @@ class Rates:
         ghost_force: (n_ghosts, 2) force on each ghost, N: minus the sum of the pair forces
             its pairs put on the real particles (mirrored ghosts folded back), so returning
             it to the FE cells conserves linear momentum exactly.
-        timings: seconds per stage: "neighbours" (update + distance filter), "extend"
+        timings: seconds per stage: "neighbours" (list update, and the distance filter on
+            the NumPy backend; the Numba loop filters inside "pair_sums"), "extend"
             (extended arrays), "pair_sums", "finish" (A⁻¹, D, W, momentum), "total".
     """
 
@@ -1107,18 +1119,22 @@ def compute_rates(particles: ParticleSet, mode: GeometryMode,
     if nmg:
         se[n + nmr + ng:, 2] *= -1.0
     mpe = rhoe * Ve  # planar mass m′ = ρV (kg/m² per radian... i.e. m/(2πr)); plane: m
-    t2 = time.perf_counter()
-    i, j, dx, hij = search.active_pairs(xe, he)
-    t3 = time.perf_counter()
     corrected = opt.momentum_form == "corrected"
-    sums_fn = _pair_sums_numba if opt.backend == "numba" else _pair_sums_numpy
     art, wq0 = None, 0.0
     if opt.artificial_stress > 0.0:
         art = artificial_stress(se, rhoe, opt.artificial_stress)  # mirrors: R_rz flips with σ_rz
         wq0 = float(_w_shape(np.array([opt.art_q0]))[0])
-    S = sums_fn(i, j, n, dx, hij, opt.support, Ve, mpe, rhoe, ve, se, ce, opt.alpha,
-                opt.beta, opt.eps_visc, corrected, art, wq0,
-                particles.m if ng else None, n + search.mirror_real.shape[0])
+    common = (opt.support, Ve, mpe, rhoe, ve, se, ce, opt.alpha, opt.beta, opt.eps_visc,
+              corrected, art, wq0, particles.m if ng else None, n + search.mirror_real.shape[0])
+    t2 = time.perf_counter()
+    if opt.backend == "numba" and HAVE_NUMBA:  # the distance filter is inside the loop
+        t3 = t2
+        S, n_pairs = _pair_sums_numba(search.pairs_i, search.pairs_j, n, xe, he, *common)
+    else:
+        i, j, dx, hij = search.active_pairs(xe, he)
+        t3 = time.perf_counter()
+        S = _pair_sums_numpy(i, j, n, dx, hij, *common)
+        n_pairs = int(i.shape[0])
     t4 = time.perf_counter()
     corrected_vg = _finish_numba if opt.backend == "numba" and HAVE_NUMBA else _finish_numpy
     D, Wsp, L, drho, dv, de, bad = corrected_vg(S, x, v, h, rho, sig, axi, opt, corrected)
@@ -1134,5 +1150,5 @@ def compute_rates(particles: ParticleSet, mode: GeometryMode,
             np.add.at(ghost_force, search.mirror_ghost, fm)
     return Rates(D=D, W=Wsp, L=L, drho_dt=drho, dv_dt=dv, de_dt=de, de_visc_dt=S.ev,
                  ghost_force=ghost_force,
-                 fallback=bad, n_pairs=int(i.shape[0]), n_candidates=search.n_candidates,
+                 fallback=bad, n_pairs=n_pairs, n_candidates=search.n_candidates,
                  n_mirrors=nmr + nmg, n_ghosts=ng, rebuilt=rebuilt, timings=timings)
