@@ -3,7 +3,8 @@
 Writes ``benchmarks/results_taylor.md`` (and ``.json``): wall time, steps, cost per
 cell-step (or particle-step), per-stage seconds; medians of ``--repeat`` runs in one process.
 
-    python3 benchmarks/bench_taylor.py        # fe 1, 2, 4; sph 1, 2; coupled 1, 2
+    python3 benchmarks/bench_taylor.py        # fe 1, 2, 4; sph 1, 2, 4; coupled 1, 2
+                                              # (res 1 and 2 to rest, 4 to 10 us)
     python3 benchmarks/bench_taylor.py --plan fe:1 coupled:1 --repeat 5
     (method sph uses the paper's lattice, 10 x 63 particles per resolution step)
 """
@@ -18,6 +19,7 @@ import statistics
 import time
 from pathlib import Path
 
+import numpy as np
 from mpi4py import MPI
 
 from fesph_fenicsx import Settings, Simulation
@@ -35,9 +37,19 @@ def one_run(comm, method: str, resolution: int, end_time: float | None) -> dict:
     t0 = time.perf_counter()
     sim = Simulation(scene, settings)
     setup = time.perf_counter() - t0
+    limits = []  # (FE, particle) stable steps of every step, s
+
+    def note_limits(sim):
+        limits.append((sim.dt_limits["fe"], sim.dt_limits["particles"]))
+
     t0 = time.perf_counter()
-    sim.run()
+    sim.run(callback=note_limits)
     wall = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
+    lim = np.array(limits)
+
+    def mean_ns(col):
+        finite = lim[np.isfinite(lim[:, col]), col]
+        return 1e9 * float(finite.mean()) if finite.size else None
     P = sim.particles
     m = taylor_measures(gather_boundary_edges(sim.fe), 0.0, TAYLOR_L0,
                         points=P.x if P.n else None,
@@ -47,15 +59,18 @@ def one_run(comm, method: str, resolution: int, end_time: float | None) -> dict:
             "points": n_points, "us_per_point_step": 1e6 * wall / (n_points * sim.n),
             "L_mm": 1e3 * m["L"], "D_mm": 1e3 * m["D"], "W_mm": 1e3 * m["W"],
             "energy_error": sim.energy_error(),
+            "dt_mean_ns": 1e9 * sim.t / max(sim.n, 1),
+            "fe_limited_steps": int((lim[:, 0] <= lim[:, 1]).sum()),
+            "fe_limit_mean_ns": mean_ns(0), "particle_limit_mean_ns": mean_ns(1),
             "stages": dict(sim.timers.seconds)}
 
 
 def main() -> None:
     p = argparse.ArgumentParser()
-    p.add_argument("--plan", nargs="+", default=["fe:1,2,4", "sph:1,2", "coupled:1,2"],
+    p.add_argument("--plan", nargs="+", default=["fe:1,2,4", "sph:1,2,4", "coupled:1,2"],
                    help="method:resolutions, e.g. fe:1,2,4")
     p.add_argument("--repeat", type=int, default=3)
-    p.add_argument("--full-to", type=int, default=1,
+    p.add_argument("--full-to", type=int, default=2,
                    help="resolutions up to this run to rest; finer ones run --short-time")
     p.add_argument("--short-time", type=float, default=10e-6, help="s")
     p.add_argument("--out", type=Path, default=HERE / "results_taylor")
@@ -97,6 +112,19 @@ def main() -> None:
                      f"{'yes' if r['to_rest'] else 'no'} | {r['steps']} | {r['wall_s']:.2f} | "
                      f"{r['setup_s']:.2f} | {r['us_per_point_step']:.3f} | {r['L_mm']:.2f} | "
                      f"{r['D_mm']:.2f} | {r['W_mm']:.2f} | {r['energy_error']:.1e} |")
+    lines += ["", "Time step: mean Δt, the steps set by the FE cells (the rest by the "
+              "particles), and the mean of each stable step over the run (with the Courant "
+              "number; ns).", "",
+              "| method | res | mean Δt | FE-limited steps | FE limit | particle limit |",
+              "|" + "---|" * 6]
+
+    def ns(x):
+        return "–" if x is None else f"{x:.1f}"
+
+    for r in rows:
+        lines.append(f"| {r['method']} | {r['resolution']} | {r['dt_mean_ns']:.1f} | "
+                     f"{r['fe_limited_steps']} of {r['steps']} | {ns(r['fe_limit_mean_ns'])} | "
+                     f"{ns(r['particle_limit_mean_ns'])} |")
     lines += ["", "Per-stage seconds (medians). `neighbours` is a part of `sph_rates` (the "
               "neighbour-list upkeep inside each rate evaluation), and so is the `ghosts` time "
               "of the rate calls; `setup` is the simulation's construction.", "",

@@ -224,6 +224,7 @@ class Simulation:
         self.t = 0.0
         self.n = 0
         self.dt_prev = 0.0
+        self.dt_limits = {"fe": math.inf, "particles": math.inf}  # of the last step, s
         self.walls = scene.walls
         self.mode = scene.mode
         # Energy booked outside the bodies' kinetic + internal energy, J. FE terms are
@@ -318,12 +319,12 @@ class Simulation:
         stops a bad run (with time, step and where)."""
         fe, s = self.fe, self.settings
         with self.timers("time_step"):
-            dt_local = math.inf
+            dt_fe = dt_p = math.inf
             act = fe.active
             if act.any():
                 trD = getattr(self, "_trD", None)
-                dt_local = fe.stable_time_step(np.zeros(fe.n_cells) if trD is None else trD,
-                                               s.Cq, s.Cl)
+                dt_fe = fe.stable_time_step(np.zeros(fe.n_cells) if trD is None else trD,
+                                            s.Cq, s.Cl)
             P = self.particles
             if P.n:
                 self._check_particles()
@@ -331,15 +332,20 @@ class Simulation:
                 cL = constitutive.longitudinal_sound_speed(P.rho, P.p, self._particle_par())
                 length = P.h / s.h_factor
                 speed = np.sqrt((P.v**2).sum(axis=1))
-                dt_local = min(dt_local, float(np.min(length / (cL + speed))))
+                dt_p = float(np.min(length / (cL + speed)))
+            dt_local = min(dt_fe, dt_p)
             bad = (self._pending_error is not None or not np.isfinite(self.f).all()
                    or math.isnan(dt_local) or dt_local <= 0.0)
-            buf = np.array([dt_local if math.isfinite(dt_local) else 1e300, -float(bad)])
-            out = np.empty(2)
+            buf = np.array([x if math.isfinite(x) else 1e300 for x in (dt_fe, dt_p)]
+                           + [-float(bad)])
+            out = np.empty(3)
             self.comm.Allreduce(buf, out, op=MPI.MIN)
-        if out[1] < 0:
+        if out[2] < 0:
             self._raise_collective()
-        dt = s.cfl * out[0]
+        # The two stable steps (s, with the Courant number; inf without cells/particles).
+        self.dt_limits = {k: s.cfl * out[i] if out[i] < 1e300 else math.inf
+                          for i, k in enumerate(("fe", "particles"))}
+        dt = s.cfl * min(out[0], out[1])
         if self.n == 0:
             self._dt0 = dt
         elif dt < s.dt_min_fraction * self._dt0:

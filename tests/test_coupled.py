@@ -300,6 +300,28 @@ def test_coupled_run_before_conversion_has_no_particle_stages():
     assert calls.get("conversion", 0) <= steps
 
 
+def test_time_step_is_the_smaller_of_the_fe_and_particle_limits():
+    """Each step reports its two stable steps; the step taken is the smaller one, the same
+    on every rank; a limit without cells or particles is inf."""
+    sim = Simulation(taylor_scene(MPI.COMM_WORLD, 1),
+                     Settings(method="coupled", end_time=1.0, rest_fraction=None))
+    seen_particles = False
+    for _ in range(300):
+        had_particles = sim.particles.n > 0  # the limits are taken at the step's start
+        sim.step()
+        lim = sim.dt_limits
+        assert sim.dt_prev == min(lim["fe"], lim["particles"])
+        assert math.isfinite(lim["fe"])
+        assert math.isfinite(lim["particles"]) == had_particles
+        seen_particles |= had_particles
+        assert sim.comm.allgather(lim) == [lim] * sim.comm.size
+    assert seen_particles, "no conversion in 300 steps"
+    sph = Simulation(taylor_scene(MPI.COMM_WORLD, 1),
+                     Settings(method="sph", lattice={0: (10, 63)}))
+    sph.step()
+    assert sph.dt_limits["fe"] == math.inf and sph.dt_prev == sph.dt_limits["particles"]
+
+
 # -- 7. bad input -------------------------------------------------------------------------------
 @pytest.mark.parametrize("value", [0.0, -0.5, math.nan], ids=["zero", "negative", "nan"])
 def test_conversion_strain_must_be_positive(value):
