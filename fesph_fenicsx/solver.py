@@ -857,6 +857,7 @@ class Simulation:
                 self._erode(gone)
                 changed = gone.size
         if self.settings.erode and self.comm.allreduce(changed):
+            self._segments = None  # the FE surface changed: on every rank (collective rebuild)
             with self.timers("mass"):
                 fe.update_mass()
         bad = np.flatnonzero(fe.active & (ratio <= 0.0))
@@ -867,7 +868,6 @@ class Simulation:
 
     def _erode(self, cells) -> None:
         lost = self.fe.deactivate(cells)
-        self._segments = None  # the FE surface changed
         self.booked["eroded_kinetic"] += lost["kinetic"]  # cells are always owned
         self.booked["eroded_internal"] += lost["internal"]
         self.eroded_mass += lost["mass"]

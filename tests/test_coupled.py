@@ -322,6 +322,32 @@ def test_time_step_is_the_smaller_of_the_fe_and_particle_limits():
     assert sph.dt_limits["fe"] == math.inf and sph.dt_prev == sph.dt_limits["particles"]
 
 
+def test_erosion_on_one_rank_resets_the_slide_surface_on_every_rank():
+    """A coupled run with erosion: a cell that erodes on one rank changes the FE surface of
+    all; every rank drops its cached surface (the rebuild is collective; a rank-local reset
+    left the ranks in different collectives: a hang under mpirun) and the next steps run."""
+    comm = MPI.COMM_WORLD
+    sim = Simulation(taylor_scene(comm, 1), Settings(method="coupled", erosion=True,
+                                                     end_time=1.0, rest_fraction=None))
+    while sim.particles.n == 0:
+        sim.step()
+    sim.step()
+    assert sim._segments is not None
+    fe = sim.fe
+    area = fe.area(fe.x)
+    if comm.rank == 0:  # one cell of rank 0 fails and is about to invert
+        c = int(np.flatnonzero(fe.active)[-1])
+        fe.failed[c] = True
+        area[c] = 0.01 * fe.area0[c]
+    n_active = comm.allreduce(int(fe.active.sum()))
+    sim._check_cells(area)
+    assert comm.allreduce(int(fe.active.sum())) == n_active - 1
+    assert sim._segments is None  # on every rank
+    for _ in range(3):
+        sim.step()
+    assert comm.allreduce(sim.eroded_mass) > 0.0
+
+
 # -- 7. bad input -------------------------------------------------------------------------------
 @pytest.mark.parametrize("value", [0.0, -0.5, math.nan], ids=["zero", "negative", "nan"])
 def test_conversion_strain_must_be_positive(value):
