@@ -70,6 +70,16 @@ def input_node_index(msh) -> npt.NDArray[np.int64]:
     return np.asarray(msh.geometry.input_global_indices, dtype=np.int64)
 
 
+def input_cell_index(msh, n_cells: int) -> npt.NDArray[np.int64]:
+    """The index each of the first ``n_cells`` local cells had in the mesh given to DOLFINx
+    (e.g. gmsh's element order): the same on any number of ranks. (DOLFINx ≥ 0.8 keeps one
+    array per cell type.)"""
+    idx = msh.topology.original_cell_index
+    if isinstance(idx, (list, tuple)):
+        idx = idx[0]
+    return np.asarray(idx, dtype=np.int64)[:n_cells].copy()
+
+
 def cell_vertices(msh) -> npt.NDArray[np.int32]:
     tdim = msh.topology.dim
     msh.topology.create_connectivity(tdim, 0)

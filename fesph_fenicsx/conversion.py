@@ -46,7 +46,8 @@ def cell_particle_data(fe, cells: npt.ArrayLike, h_factor: float = H_FACTOR) -> 
             "x": fe.x[nodes].mean(axis=1), "v": mom / mass[:, None], "h": h, "h0": h0,
             "mat": fe.material_index[cells], "body": fe.body[cells],
             "sdev": st.sdev[cells].copy(), "p": st.p[cells].copy(), "q": np.zeros(cells.size),
-            "e": st.e[cells] + lost / mass, "eps_p": st.eps_p[cells].copy(), "source": cells}
+            "e": st.e[cells] + lost / mass, "eps_p": st.eps_p[cells].copy(),
+            "source": fe.input_cell[cells]}
 
 
 def lattice_particle_data(fe, body: int, counts: tuple[int, int], h_factor: float = H_FACTOR
@@ -138,13 +139,19 @@ def points_in_triangles(pts: Array, tri: Array) -> npt.NDArray[np.bool_]:
 
 
 def allgather_particle_data(comm, data: dict) -> dict:
-    """Collective. Concatenate the particle data of all ranks (particles are replicated)."""
+    """Collective. Concatenate the particle data of all ranks (particles are replicated),
+    ordered by ``source`` (the input-mesh cell) if given: the particles' order, and with it
+    the order in which the slide lines correct them one after the other, does not depend on
+    the partition."""
     parts = comm.allgather(data)
     out = {}
     for key in data:
         vals = [np.atleast_1d(np.asarray(p[key])) if np.ndim(p[key]) else
                 np.full(np.shape(p["m"])[0], p[key]) for p in parts]
         out[key] = np.concatenate(vals)
+    if "source" in out:
+        order = np.argsort(out["source"], kind="stable")
+        out = {key: val[order] for key, val in out.items()}
     return out
 
 

@@ -168,6 +168,7 @@ class FESolid:
         self.global_node = imap.local_to_global(np.arange(self.n_nodes, dtype=np.int32))
         # A node's index in the input mesh: an order that does not depend on the partition.
         self.input_node = _dolfinx.input_node_index(msh)[self.geo_of_node]
+        self.input_cell = _dolfinx.input_cell_index(msh, self.n_cells)  # likewise for cells
         self.sdof = _dolfinx.cell_dofs(self.S)[: self.n_cells, 0].astype(np.int64)
 
         # Bodies and materials per cell.

@@ -160,7 +160,8 @@ _FIELDS: dict[str, tuple[tuple[int, ...], type, str]] = {
     "mat": ((), np.int64, "material index into the scene's material list"),
     "body": ((), np.int64, "body index"),
     "id": ((), np.int64, "unique particle id (running counter, never reused)"),
-    "source": ((), np.int64, "FE cell the particle came from, -1 if none"),
+    "source": ((), np.int64, "FE cell the particle came from (its index in the input mesh), "
+                             "-1 if none"),
     "m": ((), np.float64, "mass, kg (axisymmetric: ring mass incl. 2πr; plane: kg/m)"),
     "rho": ((), np.float64, "density, kg/m³"),
     "rho0": ((), np.float64, "reference density of eq. (2), kg/m³"),

@@ -303,3 +303,36 @@ def test_block_at_rest_parallel_equals_serial():
     the other, so their order matters (reversing it moves this result by ~2e-4): it follows
     the input mesh's node numbers, not DOLFINx's partition-dependent global numbers."""
     assert_parallel_equals_serial(at_rest_velocities, keys=("v_bottom",), rel_tol=1e-10)
+
+
+def coupled_rod_state(comm) -> dict:
+    """Rod on plate, coupled, 1 mm cells, 150 steps (≈ 5.7 µs, ~130 particles, slide lines
+    and body contacts every step): particles in their own order, FE nodes by input index."""
+    sim = Simulation(rod_target_scene(comm, "plate", cell_size=1e-3),
+                     Settings(method="coupled", end_time=1.0, rest_fraction=None))
+    for _ in range(150):
+        sim.step()
+    fe, P = sim.fe, sim.particles
+    o = slice(0, fe.n_owned_nodes)
+    parts = comm.allgather((fe.input_node[o], fe.x[o]))
+    order = np.argsort(np.concatenate([p[0] for p in parts]))
+    return {"x_nodes": np.concatenate([p[1] for p in parts])[order], "x_p": P.x.copy(),
+            "v_p": P.v.copy(), "source": P.source.copy(), "slide_pairs": sim.slide_line_pairs}
+
+
+def test_coupled_rod_parallel_equals_serial_particle_by_particle():
+    """Under mpirun the coupled rod run equals a serial run particle by particle (same order,
+    positions and velocities within 1e-10 relative, the summation order of the distributed
+    assembly only). The slide lines correct particles one after the other, so the particles'
+    order must not follow the partition: converted cells are appended in input-mesh order
+    (ordered by rank, the runs parted at step 72 by 1.6e-7 m, 2.6e-5 m at step 150)."""
+    if MPI.COMM_WORLD.size == 1:
+        import pytest
+
+        pytest.skip("needs mpirun -n 2 (the suite runs again under mpirun)")
+    par, ser = coupled_rod_state(MPI.COMM_WORLD), coupled_rod_state(MPI.COMM_SELF)
+    assert par["x_p"].shape[0] > 50 and np.array_equal(par["source"], ser["source"])
+    assert par["slide_pairs"] == ser["slide_pairs"]
+    for key, scale in (("x_nodes", 0.05), ("x_p", 0.05), ("v_p", ROD_ON_PLATE_V0)):
+        err = float(np.abs(par[key] - ser[key]).max()) / scale
+        assert err < 1e-10, (key, err)
