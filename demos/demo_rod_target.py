@@ -61,14 +61,14 @@ CASES = {
 
 
 def run_one(comm, case: str, method: str, cell_size: float, figure_times, out_dir: Path,
-            quiet: bool, n_paraview: int) -> tuple[dict, dict]:
+            quiet: bool, n_paraview: int, sph_energy: str) -> tuple[dict, dict]:
     """One method: the run, its figures and history. Returns its summary and, per figure
     time, a snapshot of what the figures draw (for the side-by-side panels)."""
     scene = rod_target_scene(comm, case, cell_size)
     lattice = rod_target_lattice(case, cell_size) if method == "sph" else None
     end_time = max(figure_times)
     sim = Simulation(scene, Settings(method=method, end_time=end_time, rest_fraction=None,
-                                     lattice=lattice),
+                                     lattice=lattice, sph_energy=sph_energy),
                      history_measures=rod_target_measures)
     at, shots = {}, {}
     pending = list(figure_times)
@@ -130,6 +130,10 @@ def main(argv=None) -> dict:
     p.add_argument("--paraview", type=int, default=10,
                    help="ParaView outputs per method over the run (0: none)")
     p.add_argument("--quiet", action="store_true", help="no progress bar or tables")
+    # The particles' energy from σ:D: with the pairwise rate (the Taylor default) the
+    # coupled half-space run collapses at 6.4 µs (benchmarks/MEASUREMENTS.md).
+    p.add_argument("--sph-energy", choices=["pairwise", "constitutive"],
+                   default="constitutive", help="Settings.sph_energy (default: constitutive)")
     args = p.parse_args(argv)
     comm = MPI.COMM_WORLD
     case = CASES[args.case]
@@ -141,13 +145,15 @@ def main(argv=None) -> dict:
     for method in methods:
         size = args.cell_size or case["cell_size"][method]
         results[method], shots[method] = run_one(comm, args.case, method, size, times,
-                                                 out_dir, args.quiet, args.paraview)
+                                                 out_dir, args.quiet, args.paraview,
+                                                 args.sph_energy)
     # The methods side by side at each figure time (the paper's layout).
     for t in times:
         panels = [shots[m][t] for m in methods if t in shots[m]]
         if panels:
             save_comparison_png(out_dir / f"comparison_{t * 1e6:.0f}us.png", panels)
-    summary = {"case": args.case, "figure_times_s": list(times), "methods": results}
+    summary = {"case": args.case, "figure_times_s": list(times), "sph_energy": args.sph_energy,
+               "methods": results}
     if comm.rank == 0:
         (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
         if not args.quiet:
