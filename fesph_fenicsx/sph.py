@@ -499,16 +499,15 @@ class NeighbourSearch:
             self.mirror_ghost = np.zeros(0, dtype=np.int64)
         xe = self.extended(x_real, x_ghost)
         if xe.shape[0] > 1 and self.radius > 0.0:
-            pairs = cKDTree(xe).query_pairs(self.radius, output_type="ndarray")
-            pairs = pairs[pairs[:, 0] < n] if pairs.size else np.zeros((0, 2), np.int64)
+            # An unbalanced, uncompacted tree builds and queries ~1.7x faster here (3 600
+            # points, 1.4e5 pairs: 8.3 -> 4.9 ms); the pairs are the same, sorted below.
+            tree = cKDTree(xe, balanced_tree=False, compact_nodes=False)
+            pairs = tree.query_pairs(self.radius, output_type="ndarray").astype(np.int64)
         else:
             pairs = np.zeros((0, 2), dtype=np.int64)
-        # Sorted by (i, j): a cache-friendly scatter, and an order that does not depend on
-        # the tree's. One sort of the keys i·N + j is ~1.5x faster than a lexsort.
-        ne = max(xe.shape[0], 1)
-        ij = pairs[:, 0].astype(np.int64) * ne + pairs[:, 1]
-        ij.sort()
-        self.pairs_i, self.pairs_j = np.divmod(ij, ne)
+        # The pairs with a real side (i < n), sorted by (i, j): a cache-friendly scatter,
+        # and an order that does not depend on the tree's.
+        self.pairs_i, self.pairs_j = _sorted_real_pairs(pairs.reshape(-1, 2), n)
         self._x_real0 = x_real.copy()
         self._x_ghost0 = x_ghost.copy()
         self._key = key
@@ -554,6 +553,23 @@ class NeighbourSearch:
         r2 = np.einsum("ki,ki->k", dx, dx)
         keep = r2 < (self.support * hij) ** 2
         return i[keep], j[keep], dx[keep], hij[keep]
+
+
+def _sorted_real_pairs_numpy(pairs: IntArray, n: int) -> tuple[IntArray, IntArray]:
+    """Pairs (i, j), i < j, with i < n, sorted by (i, j) (one sort of the keys i·N + j)."""
+    pairs = pairs[pairs[:, 0] < n]
+    ne = int(pairs[:, 1].max(initial=0)) + 1
+    ij = pairs[:, 0] * ne + pairs[:, 1]
+    ij.sort()
+    return np.divmod(ij, ne)
+
+
+def _sorted_real_pairs(pairs: IntArray, n: int) -> tuple[IntArray, IntArray]:
+    """:func:`_sorted_real_pairs_numpy`, compiled: a counting sort by i, then each i's few
+    j sorted (at 6 000 points and 3e5 pairs ~4x faster than the key sort)."""
+    if HAVE_NUMBA:
+        return _sorted_real_pairs_loop(np.ascontiguousarray(pairs), int(n))
+    return _sorted_real_pairs_numpy(pairs, n)
 
 
 def brute_force_pairs(x: Array, h: Array, support: float = 2.0) -> IntArray:
@@ -799,6 +815,28 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
                 es[a] += mb * wE
                 ev[a] += mb * wV
         return n_active
+
+    @_nb.njit(cache=True)
+    def _sorted_real_pairs_loop(pairs, n):  # pragma: no cover
+        start = np.zeros(n + 1, dtype=np.int64)
+        for k in range(pairs.shape[0]):
+            a = pairs[k, 0]
+            if a < n:
+                start[a + 1] += 1
+        for a in range(n):
+            start[a + 1] += start[a]
+        pi = np.empty(start[n], dtype=np.int64)
+        pj = np.empty(start[n], dtype=np.int64)
+        fill = start[:n].copy()
+        for k in range(pairs.shape[0]):
+            a = pairs[k, 0]
+            if a < n:
+                pj[fill[a]] = pairs[k, 1]
+                fill[a] += 1
+        for a in range(n):
+            pi[start[a]:start[a + 1]] = a
+            pj[start[a]:start[a + 1]].sort()
+        return pi, pj
 
     @_nb.njit(cache=True)
     def _active_pairs_loop(pi, pj, xe, he, support):  # pragma: no cover

@@ -106,6 +106,22 @@ def _brute_labels(mode, x, h, xg, hg, support) -> set:
             if lab[a][0] == "r" or lab[b][0] == "r"}
 
 
+@pytest.mark.parametrize("n_points, n_real, n_draws", [(0, 0, 0), (12, 5, 40), (3000, 2000, 60000)])
+def test_sorted_real_pairs_compiled_equals_numpy(n_points, n_real, n_draws):
+    """The compiled counting sort of the neighbour list keeps the pairs with a real side
+    and orders them by (i, j), exactly as the NumPy key sort does, from any input order."""
+    rng = np.random.default_rng(n_points)
+    a, b = rng.integers(0, max(n_points, 1), (2, n_draws))
+    pairs = np.unique(np.stack([np.minimum(a, b), np.maximum(a, b)], axis=1)[a != b], axis=0)
+    pairs = pairs[rng.permutation(pairs.shape[0])].reshape(-1, 2).astype(np.int64)
+    i, j = sph._sorted_real_pairs(pairs, n_real)
+    i_ref, j_ref = sph._sorted_real_pairs_numpy(pairs, n_real)
+    np.testing.assert_array_equal(i, i_ref)
+    np.testing.assert_array_equal(j, j_ref)
+    assert np.all(i < n_real) and np.all(np.diff(i * (n_points + 1) + j) > 0)
+    assert i.size == int((pairs[:, 0] < n_real).sum())
+
+
 @pytest.mark.parametrize("with_ghosts", [False, True])
 def test_neighbours_match_brute_force_and_verlet_reuse(mode, with_ghosts):
     rng = np.random.default_rng(2)
