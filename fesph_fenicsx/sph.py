@@ -428,9 +428,12 @@ class NeighbourSearch:
     first, so i < n). Mirrors (axisymmetric) are made for every real or ghost point with
     r < R at build time.
 
-    The list is reused while 2·d_max + κ·max(h_now) ≤ R, d_max the largest displacement of
-    a real or ghost point since the build: then every pair with |xᵢⱼ| < κ h_ij now was
-    within R at the build, and every point that now needs a mirror (r < κ max h) had one.
+    Of those it keeps the pairs within (ρᵢ + ρⱼ)/2, each point's reach ρ = κ h + skin·κ·max h
+    (R alone, set by the largest h, would keep several times the pairs needed where h
+    varies). The list is reused while 2·d_max + κ·max(h_now) ≤ R and 2·d_max ≤ min(ρ − κ h_now)
+    over the points, d_max the largest displacement of a real or ghost point since the
+    build: then every pair with |xᵢⱼ| < κ h_ij now was kept at the build, and every point
+    that now needs a mirror (r < κ max h) had one.
     It is rebuilt when that fails or when n, the ghosts (ids or count) or the mode change.
 
     Attributes:
@@ -456,6 +459,8 @@ class NeighbourSearch:
         self.pairs_j: IntArray = np.zeros(0, dtype=np.int64)
         self._x_real0 = np.zeros((0, 2))
         self._x_ghost0 = np.zeros((0, 2))
+        self._reach_real = np.zeros(0)
+        self._reach_ghost = np.zeros(0)
 
     @property
     def n_candidates(self) -> int:
@@ -473,7 +478,11 @@ class NeighbourSearch:
             d = x_ghost - self._x_ghost0
             d2 = max(d2, float(np.max(np.einsum("ni,ni->n", d, d))))
         hmax = max(float(h_real.max(initial=0.0)), float(h_ghost.max(initial=0.0)))
-        return 2.0 * np.sqrt(d2) + self.support * hmax > self.radius
+        # Each point's own slack (see update): a pair that is now within κ h_ij was kept.
+        slack = min(float((self._reach_real - self.support * h_real).min(initial=np.inf)),
+                    float((self._reach_ghost - self.support * h_ghost).min(initial=np.inf)))
+        dmax2 = 2.0 * np.sqrt(d2)
+        return dmax2 + self.support * hmax > self.radius or dmax2 > slack
 
     def update(self, x_real: Array, h_real: Array, mode: GeometryMode,
                x_ghost: Array | None = None, h_ghost: Array | None = None,
@@ -505,9 +514,17 @@ class NeighbourSearch:
             pairs = tree.query_pairs(self.radius, output_type="ndarray").astype(np.int64)
         else:
             pairs = np.zeros((0, 2), dtype=np.int64)
-        # The pairs with a real side (i < n), sorted by (i, j): a cache-friendly scatter,
-        # and an order that does not depend on the tree's.
-        self.pairs_i, self.pairs_j = _sorted_real_pairs(pairs.reshape(-1, 2), n)
+        # Kept: the pairs with a real side (i < n) within (ρᵢ + ρⱼ)/2 of each other, with
+        # each point's reach ρ = κ h + skin κ h_max (the one radius R is set by the largest
+        # h, which inflates the list where h varies: 4.7 candidates per active pair in the
+        # coupled half-space). Sorted by (i, j): a cache-friendly scatter, and an order that
+        # does not depend on the tree's. The list holds every pair within κ h_ij while
+        # 2 d_max ≤ min over points of (ρ − κ h), checked in _needs_build.
+        margin = self.skin * self.support * hmax
+        self._reach_real = self.support * h_real + margin
+        self._reach_ghost = self.support * h_ghost + margin
+        reach = self.extended(self._reach_real, self._reach_ghost, "scalar")
+        self.pairs_i, self.pairs_j = _sorted_real_pairs(pairs.reshape(-1, 2), n, xe, reach)
         self._x_real0 = x_real.copy()
         self._x_ghost0 = x_ghost.copy()
         self._key = key
@@ -555,21 +572,29 @@ class NeighbourSearch:
         return i[keep], j[keep], dx[keep], hij[keep]
 
 
-def _sorted_real_pairs_numpy(pairs: IntArray, n: int) -> tuple[IntArray, IntArray]:
-    """Pairs (i, j), i < j, with i < n, sorted by (i, j) (one sort of the keys i·N + j)."""
+def _sorted_real_pairs_numpy(pairs: IntArray, n: int, x: Array, reach: Array
+                             ) -> tuple[IntArray, IntArray]:
+    """Pairs (i, j), i < j, with i < n and |xᵢ − xⱼ| < (reachᵢ + reachⱼ)/2, sorted by (i, j)
+    (one sort of the keys i·N + j)."""
     pairs = pairs[pairs[:, 0] < n]
+    d = x[pairs[:, 0]] - x[pairs[:, 1]]
+    lim = 0.5 * (reach[pairs[:, 0]] + reach[pairs[:, 1]])
+    pairs = pairs[np.einsum("ki,ki->k", d, d) < lim * lim]
     ne = int(pairs[:, 1].max(initial=0)) + 1
     ij = pairs[:, 0] * ne + pairs[:, 1]
     ij.sort()
     return np.divmod(ij, ne)
 
 
-def _sorted_real_pairs(pairs: IntArray, n: int) -> tuple[IntArray, IntArray]:
-    """:func:`_sorted_real_pairs_numpy`, compiled: a counting sort by i, then each i's few
-    j sorted (at 6 000 points and 3e5 pairs ~4x faster than the key sort)."""
+def _sorted_real_pairs(pairs: IntArray, n: int, x: Array, reach: Array
+                       ) -> tuple[IntArray, IntArray]:
+    """:func:`_sorted_real_pairs_numpy`, compiled: the distance filter and a counting sort
+    by i, then each i's few j sorted."""
     if HAVE_NUMBA:
-        return _sorted_real_pairs_loop(np.ascontiguousarray(pairs), int(n))
-    return _sorted_real_pairs_numpy(pairs, n)
+        return _sorted_real_pairs_loop(np.ascontiguousarray(pairs), int(n),
+                                       np.ascontiguousarray(x, dtype=np.float64),
+                                       np.ascontiguousarray(reach, dtype=np.float64))
+    return _sorted_real_pairs_numpy(pairs, n, x, reach)
 
 
 def brute_force_pairs(x: Array, h: Array, support: float = 2.0) -> IntArray:
@@ -817,20 +842,27 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
         return n_active
 
     @_nb.njit(cache=True)
-    def _sorted_real_pairs_loop(pairs, n):  # pragma: no cover
+    def _sorted_real_pairs_loop(pairs, n, x, reach):  # pragma: no cover
+        m = pairs.shape[0]
+        keep = np.zeros(m, dtype=np.bool_)
         start = np.zeros(n + 1, dtype=np.int64)
-        for k in range(pairs.shape[0]):
-            a = pairs[k, 0]
+        for k in range(m):
+            a, b = pairs[k, 0], pairs[k, 1]
             if a < n:
-                start[a + 1] += 1
+                d0 = x[a, 0] - x[b, 0]
+                d1 = x[a, 1] - x[b, 1]
+                lim = 0.5 * (reach[a] + reach[b])
+                if d0 * d0 + d1 * d1 < lim * lim:
+                    keep[k] = True
+                    start[a + 1] += 1
         for a in range(n):
             start[a + 1] += start[a]
         pi = np.empty(start[n], dtype=np.int64)
         pj = np.empty(start[n], dtype=np.int64)
         fill = start[:n].copy()
-        for k in range(pairs.shape[0]):
-            a = pairs[k, 0]
-            if a < n:
+        for k in range(m):
+            if keep[k]:
+                a = pairs[k, 0]
                 pj[fill[a]] = pairs[k, 1]
                 fill[a] += 1
         for a in range(n):

@@ -108,18 +108,24 @@ def _brute_labels(mode, x, h, xg, hg, support) -> set:
 
 @pytest.mark.parametrize("n_points, n_real, n_draws", [(0, 0, 0), (12, 5, 40), (3000, 2000, 60000)])
 def test_sorted_real_pairs_compiled_equals_numpy(n_points, n_real, n_draws):
-    """The compiled counting sort of the neighbour list keeps the pairs with a real side
-    and orders them by (i, j), exactly as the NumPy key sort does, from any input order."""
+    """The compiled filter and counting sort of the neighbour list keep the pairs with a
+    real side within the mean reach of the two points and order them by (i, j), exactly as
+    the NumPy version does, from any input order."""
     rng = np.random.default_rng(n_points)
     a, b = rng.integers(0, max(n_points, 1), (2, n_draws))
     pairs = np.unique(np.stack([np.minimum(a, b), np.maximum(a, b)], axis=1)[a != b], axis=0)
     pairs = pairs[rng.permutation(pairs.shape[0])].reshape(-1, 2).astype(np.int64)
-    i, j = sph._sorted_real_pairs(pairs, n_real)
-    i_ref, j_ref = sph._sorted_real_pairs_numpy(pairs, n_real)
+    x = rng.uniform(0.0, 1.0, (n_points, 2))
+    reach = rng.uniform(0.2, 0.8, n_points)
+    i, j = sph._sorted_real_pairs(pairs, n_real, x, reach)
+    i_ref, j_ref = sph._sorted_real_pairs_numpy(pairs, n_real, x, reach)
     np.testing.assert_array_equal(i, i_ref)
     np.testing.assert_array_equal(j, j_ref)
     assert np.all(i < n_real) and np.all(np.diff(i * (n_points + 1) + j) > 0)
-    assert i.size == int((pairs[:, 0] < n_real).sum())
+    real = pairs[pairs[:, 0] < n_real]
+    near = (np.linalg.norm(x[real[:, 0]] - x[real[:, 1]], axis=1)
+            < 0.5 * (reach[real[:, 0]] + reach[real[:, 1]]))
+    assert i.size == int(near.sum()) and (n_points < 100 or 0 < i.size < real.shape[0])
 
 
 @pytest.mark.parametrize("with_ghosts", [False, True])
@@ -161,6 +167,30 @@ def test_neighbours_match_brute_force_and_verlet_reuse(mode, with_ghosts):
     assert search.update(x, h, mode, xg, hg)
     check()
     assert search.n_builds == 3
+
+
+def test_neighbour_list_complete_while_individual_h_grow(mode):
+    """Points of small h whose h grows (an expanding particle) need pairs beyond the reach
+    they had at the build even when the largest h is unchanged: over a random walk of
+    moves and h changes the reused list holds every pair within κ h_ij (brute force),
+    and it is reused on some steps and rebuilt on others."""
+    rng = np.random.default_rng(11)
+    n, ng = 250, 40
+    L = 2.0e-2
+    x = rng.uniform(0.0, L, (n, 2))
+    h = np.where(rng.uniform(size=n) < 0.1, 1.5e-3, 0.5e-3)  # a few large, many small
+    xg, hg = rng.uniform(0.0, L, (ng, 2)), np.full(ng, 0.5e-3)
+    search = sph.NeighbourSearch(support=2.0, skin=0.2)
+    reused = 0
+    for _ in range(30):
+        reused += not search.update(x, h, mode, xg, hg)
+        xe, he = search.extended(x, xg), search.extended(h, hg, "scalar")
+        i, j, _, _ = search.active_pairs(xe, he)
+        assert _labels(search, n, ng, i, j) == _brute_labels(mode, x, h, xg, hg, 2.0)
+        x = np.abs(x + rng.normal(0.0, 0.01e-3, x.shape))
+        grow = rng.uniform(size=n) < 0.2
+        h = np.where(grow & (h < 1e-3), h * rng.uniform(1.0, 1.25, n), h)
+    assert 0 < reused < 30 and search.n_builds > 1
 
 
 # ------------------------------------------------------------------------------ gradient
