@@ -646,7 +646,8 @@ def gather_active_cells(fe, cells: BoolArray | None = None) -> tuple[IntArray, A
 def global_boundary_segments(fe, cells: BoolArray | None = None) -> IntArray:
     """Collective. Oriented boundary segments (global node id pairs, outward normal on the
     right of a → b) of the active FE region over all ranks (or of the region of the cells
-    in the mask ``cells``)."""
+    in the mask ``cells``), gathered and found afresh: the readable reference of
+    :class:`BoundaryTracker`, which the solver uses."""
     gid, xy = gather_active_cells(fe, cells)
     if gid.shape[0] == 0:
         return np.zeros((0, 2), dtype=np.int64)
