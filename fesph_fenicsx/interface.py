@@ -664,23 +664,21 @@ class BoundaryTracker:
     re-gathering the mesh: the cells' oriented edges are gathered and numbered once; a call
     gathers only the mask and counts, per edge, the masked cells that use it.
 
-    The orientation is taken from the geometry at construction (cells do not invert: an
-    inverted cell stops the run). The segments come in the same order as from
-    :func:`global_boundary_segments`: sorted by (min, max) global node id.
+    The orientation is the cells' own (``fe.orientation``, the sign of the initial area:
+    cells do not invert, an inverted cell stops the run). The segments come in the same
+    order as from :func:`global_boundary_segments`: sorted by (min, max) global node id.
     """
 
     def __init__(self, fe):
         self.comm = fe.comm
-        gid, xy = gather_active_cells(fe, np.ones(fe.n_cells, dtype=bool))
-        e1, e2 = xy[:, 1] - xy[:, 0], xy[:, 2] - xy[:, 0]
-        cw = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0] < 0.0
-        gid = gid.copy()
+        parts = allgather(fe.comm, (fe.global_node[fe.cells], fe.orientation))
+        gid = np.concatenate([p[0] for p in parts]).astype(np.int64)
+        cw = np.concatenate([p[1] for p in parts]) < 0.0
         gid[cw] = gid[cw][:, ::-1]
         self._edges = gid[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)  # (3 n_cells, 2), oriented
         lo, hi = self._edges.min(axis=1), self._edges.max(axis=1)
         key = lo * (int(hi.max(initial=0)) + 1) + hi
         _, self._edge_id = np.unique(key, return_inverse=True)
-        self._edge_id = self._edge_id.reshape(-1)
         self._n_edges = int(self._edge_id.max(initial=-1)) + 1
 
     def segments(self, mask: BoolArray) -> IntArray:
