@@ -53,6 +53,8 @@ import numpy as np
 import numpy.typing as npt
 from scipy.spatial import cKDTree
 
+from .constitutive import bulk_sound_speed_point
+
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 BoolArray = npt.NDArray[np.bool_]
@@ -338,6 +340,103 @@ def slide_line_correct(xs: npt.ArrayLike, vs: npt.ArrayLike, ms: npt.ArrayLike,
     energy, approaching = slide_line_apply(xs_, vs_, ms_, xm, vm, mm, idx, seg_nodes, idx)
     return SlideLineResult(xs_, vs_, xm[:K].copy(), vm[:K].copy(), xm[K:].copy(),
                            vm[K:].copy(), energy, approaching)
+
+
+# --------------------------------------------------------------------------------------------
+# Particles against FE segments: the compiled pass of the coupled method's slide lines
+# --------------------------------------------------------------------------------------------
+
+
+@numba.njit(cache=True)
+def shifted_segments(xn, seg, R):  # pragma: no cover
+    """Segments pushed out along their outward normal by R (m): the surface a particle
+    centre of radius ≤ R touches. Returns (length (S,), normal (S, 2), end points (2S, 2):
+    node-1 ends then node-2 ends, midpoints (S, 2))."""
+    ns = seg.shape[0]
+    length = np.empty(ns)
+    nrm = np.empty((ns, 2))
+    ends = np.empty((2 * ns, 2))
+    mid = np.empty((ns, 2))
+    for k in range(ns):
+        a, b = seg[k, 0], seg[k, 1]
+        tx, ty = xn[b, 0] - xn[a, 0], xn[b, 1] - xn[a, 1]
+        L = np.hypot(tx, ty)
+        length[k] = L
+        nx, ny = ty / L, -tx / L
+        nrm[k, 0], nrm[k, 1] = nx, ny
+        ends[k, 0], ends[k, 1] = xn[a, 0] + R * nx, xn[a, 1] + R * ny
+        ends[ns + k, 0], ends[ns + k, 1] = xn[b, 0] + R * nx, xn[b, 1] + R * ny
+        mid[k, 0] = 0.5 * (ends[k, 0] + ends[ns + k, 0])
+        mid[k, 1] = 0.5 * (ends[k, 1] + ends[ns + k, 1])
+    return length, nrm, ends, mid
+
+
+@numba.njit(cache=True)
+def _particle_slide_kernel(px, pv, pm, reach, R, best_k, best_d, inside, wall_p, wall_n,
+                           xn, vn, mn, seg, nrm, move_positions):  # pragma: no cover
+    """The particle slide-line pass after the search (see ``Simulation._slide_lines``).
+
+    A particle with a penetrated pushed-out segment ``best_k`` (depth ``best_d`` below it)
+    is in contact when its centre is within its own radius outside the segment, or when it
+    lies inside an active cell. Each such pair gets its slave, the particle's centre moved
+    in by its radius (mass ∞ if the particle touches a wall), and the pairs are corrected in
+    particle order by :func:`_slide_line_kernel`. Velocities of particles and nodes are
+    updated in place, and positions too if ``move_positions``.
+
+    Returns (status, slave particles, segments, energy per pair): status −1 if applied;
+    k ≥ 0 if pair k has a mass ≤ 0 or NaN (or all three infinite), nothing modified; −2 − k
+    if pair k is degenerate (pairs before it applied).
+    """
+    n = px.shape[0]
+    count = 0
+    for p in range(n):
+        k = best_k[p]
+        if k >= 0 and ((best_d[p] - R <= 0.0 and best_d[p] >= R - reach[p]) or inside[p]):
+            count += 1
+    sl = np.empty(count, dtype=np.int64)
+    sg = np.empty(count, dtype=np.int64)
+    c = 0
+    for p in range(n):
+        k = best_k[p]
+        if k >= 0 and ((best_d[p] - R <= 0.0 and best_d[p] >= R - reach[p]) or inside[p]):
+            sl[c] = p
+            sg[c] = k
+            c += 1
+    xs = np.empty((count, 2))
+    vs = np.empty((count, 2))
+    ms = np.empty(count)
+    for c in range(count):
+        p, k = sl[c], sg[c]
+        xs[c, 0] = px[p, 0] - reach[p] * nrm[k, 0]
+        xs[c, 1] = px[p, 1] - reach[p] * nrm[k, 1]
+        vs[c, 0], vs[c, 1] = pv[p, 0], pv[p, 1]
+        on = False
+        for w in range(wall_p.shape[0]):
+            gap = ((px[p, 0] - wall_p[w, 0]) * wall_n[w, 0]
+                   + (px[p, 1] - wall_p[w, 1]) * wall_n[w, 1] - reach[p])
+            if gap <= 1e-9 * reach[p]:
+                on = True
+        ms[c] = np.inf if on else pm[p]
+    energy = np.zeros(count)
+    for c in range(count):  # the zero-mass guard, before anything is modified
+        a, b = seg[sg[c], 0], seg[sg[c], 1]
+        m1, m2 = mn[a], mn[b]
+        if (not ms[c] > 0.0 or not m1 > 0.0 or not m2 > 0.0
+                or (np.isinf(ms[c]) and np.isinf(m1) and np.isinf(m2))):
+            return c, sl, sg, energy
+    xm = xn if move_positions else xn.copy()
+    approaching = np.zeros(count, dtype=np.bool_)
+    status = _slide_line_kernel(xs, vs, ms, xm, vn, mn, np.arange(count), seg, sg, energy,
+                                approaching, 0.0)
+    if status != _OK:
+        return -2 - status, sl, sg, energy
+    for c in range(count):
+        p, k = sl[c], sg[c]
+        pv[p, 0], pv[p, 1] = vs[c, 0], vs[c, 1]
+        if move_positions:
+            px[p, 0] = xs[c, 0] + reach[p] * nrm[k, 0]
+            px[p, 1] = xs[c, 1] + reach[p] * nrm[k, 1]
+    return _OK, sl, sg, energy
 
 
 # --------------------------------------------------------------------------------------------
@@ -777,18 +876,17 @@ class GhostSearch:
     def update(self, fe, particles, h_factor: float, support: float) -> IntArray:
         """This rank's candidate cells, rebuilt if needed."""
         P = particles
-        act = np.flatnonzero(fe.active)
-        if P.n == 0 or act.size == 0:
+        if P.n == 0 or not fe.active.any():
             self._n_particles = -1
             self.cells = np.zeros(0, dtype=np.int64)
             return self.cells
-        h_cell = float(_cell_h(fe, act, h_factor).max())
+        h_cell = _max_cell_h(fe.area0, fe.par.rho0, fe.state.rho, fe.active, float(h_factor),
+                             _inv_nu(fe))
         reach = support * 0.5 * (float(P.h.max()) + h_cell)
         if (P.n == self._n_particles and fe.active[self.cells].all()
                 and 2.0 * self._displacement(fe, P) + reach <= self._radius):
             return self.cells
-        from scipy.spatial import cKDTree
-
+        act = np.flatnonzero(fe.active)
         self._radius = (1.0 + self.skin) * reach
         xc = fe.node_mean(fe.x, act)
         d, _ = cKDTree(P.x).query(xc, distance_upper_bound=self._radius)
@@ -804,15 +902,58 @@ class GhostSearch:
         return max(_max_displacement(P.x, self._xp0), _max_displacement(fe.x, self._xn0))
 
 
+def _inv_nu(fe) -> float:
+    """1/ν of eq. (2) for the scene's mode."""
+    from .sph import NU
+
+    return 1.0 / NU[fe.scene.mode]
+
+
+@numba.njit(cache=True)
+def _max_cell_h(area0, rho0, rho, active, h_factor, inv_nu):  # pragma: no cover
+    """The largest ghost h (eq. 2, h₀ = h_factor √A₀) over the active cells, m."""
+    out = 0.0
+    for c in range(area0.shape[0]):
+        if active[c]:
+            out = max(out, h_factor * np.sqrt(area0[c]) * (rho0[c] / rho[c]) ** inv_nu)
+    return out
+
+
+@numba.njit(cache=True)
+def _ghost_fields(x, v, cells, c, cell_mass, rho, p, area0, rho0, c0, s, gamma0, h_factor,
+                  inv_nu):  # pragma: no cover
+    """Node-mean position and velocity, mass, density, h (eq. 2) and bulk sound speed of
+    the cells ``c`` as ghost particles."""
+    k = c.shape[0]
+    xg = np.empty((k, 2))
+    vg = np.empty((k, 2))
+    mg = np.empty(k)
+    rg = np.empty(k)
+    hg = np.empty(k)
+    cg = np.empty(k)
+    for i in range(k):
+        e = c[i]
+        a, b, d = cells[e, 0], cells[e, 1], cells[e, 2]
+        for j in range(2):
+            xg[i, j] = (x[a, j] + x[b, j] + x[d, j]) / 3.0
+            vg[i, j] = (v[a, j] + v[b, j] + v[d, j]) / 3.0
+        mg[i] = cell_mass[e]
+        rg[i] = rho[e]
+        hg[i] = h_factor * np.sqrt(area0[e]) * (rho0[e] / rho[e]) ** inv_nu
+        cg[i] = bulk_sound_speed_point(rho[e], p[e], rho0[e], c0[e], s[e], gamma0[e])
+    return xg, vg, mg, rg, hg, cg
+
+
 def _cell_h(fe, c: IntArray, h_factor: float) -> Array:
-    """h of cells ``c`` as ghosts: eq. (2) with h₀ = h_factor √A₀."""
+    """h of cells ``c`` as ghosts: eq. (2) with h₀ = h_factor √A₀ (the NumPy reference of
+    :func:`_max_cell_h` and :func:`_ghost_fields`)."""
     from .sph import smoothing_length
 
     return smoothing_length(h_factor * np.sqrt(fe.area0[c]), fe.par.rho0[c], fe.state.rho[c],
                             fe.scene.mode)
 
 
-def fe_ghosts(fe, cells: IntArray, h_factor: float, bulk_sound_speed):
+def fe_ghosts(fe, cells: IntArray, h_factor: float):
     """Collective. This rank's ghost cells ``cells`` (from :class:`GhostSearch`) as ghost
     ("virtual") particles of all ranks (paper §3.3, ALGORITHM.md §5.1): the cell's mass,
     density and stress, the mean of its nodes' positions and velocities, h from eq. (2) with
@@ -825,10 +966,12 @@ def fe_ghosts(fe, cells: IntArray, h_factor: float, bulk_sound_speed):
     c = cells[fe.active[cells]]
     data = None
     if c.size:
-        st = fe.state
-        data = (fe.node_mean(fe.x, c), fe.node_mean(fe.v, c), fe.cell_mass[c], st.rho[c],
-                _cell_h(fe, c, h_factor), bulk_sound_speed(st.rho[c], st.p[c], fe.par.take(c)),
-                st.sdev[c], st.p[c], st.q[c], ghost_ids(fe.comm.rank, c))
+        st, par = fe.state, fe.par
+        xg, vg, mg, rhog, hg, cg = _ghost_fields(
+            fe.x, fe.v, fe.cells, c, fe.cell_mass, st.rho, st.p, fe.area0, par.rho0, par.c0,
+            par.s, par.gamma0, float(h_factor), _inv_nu(fe))
+        data = (xg, vg, mg, rhog, hg, cg, st.sdev[c], st.p[c], st.q[c],
+                ghost_ids(fe.comm.rank, c))
     parts = allgather(fe.comm, data)
     parts = [p for p in parts if p is not None]
     if not parts:

@@ -27,9 +27,13 @@ from .conversion import (
 from .fe import FESolid
 from .interface import (
     DEPTH_FRACTION_DEFAULT,
+    XI_TOL_DEFAULT,
     BoundaryTracker,
     GhostSearch,
     VerletPairs,
+    _best_contacts,
+    _check_masses,
+    _particle_slide_kernel,
     cell_centroids,
     contact_search_radius,
     fe_ghosts,
@@ -40,6 +44,7 @@ from .interface import (
     points_in_cells,
     scatter_nodes,
     segment_geometry,
+    shifted_segments,
     slide_line_apply,
 )
 from .materials import PointParameters
@@ -217,6 +222,10 @@ class Simulation:
         self._body_pairs: dict[tuple[int, int], VerletPairs] = {}  # candidates per body pair
         self.body_contact_pairs = 0
         self._slide_pairs = VerletPairs()  # particle–segment candidates of the slide lines
+        self._wall_points = np.array([w.point for w in scene.walls], dtype=np.float64
+                                     ).reshape(-1, 2)
+        self._wall_normals = np.array([w.normal for w in scene.walls], dtype=np.float64
+                                      ).reshape(-1, 2)
         self._cell_pairs = VerletPairs()  # particle–cell candidates for "inside a cell"
         self.conversions = 0
         self.slide_line_pairs = 0
@@ -393,8 +402,7 @@ class Simulation:
                         self.ghost_search.update(self.fe, P, h_factor,
                                                  self.settings.sph.support)
                         self._ghost_conversions = self.conversions
-                    gs = fe_ghosts(self.fe, self.ghost_search.cells, h_factor,
-                                   constitutive.bulk_sound_speed)
+                    gs = fe_ghosts(self.fe, self.ghost_search.cells, h_factor)
             self._last_ghosts = gs
             search = self.search if gs is not None or not self._coupled else self.search_plain
             rates = compute_rates(P, self.mode, self.settings.sph, gs, search)
@@ -696,49 +704,52 @@ class Simulation:
             nodes = gather_nodes(fe, gids, mine)
             reach = self.particle_radius()
             R = float(reach.max())
-            # Segments pushed out by the largest radius, each with its own two nodes.
-            length, _, nrm = segment_geometry(seg, nodes.x)
-            shifted = np.concatenate([nodes.x[seg[:, 0]] + R * nrm,
-                                      nodes.x[seg[:, 1]] + R * nrm])
+            # Segments pushed out by the largest radius (each with its own two nodes).
+            length, nrm, shifted, mid = shifted_segments(nodes.x, seg, R)
+            if not (length > 0.0).all():
+                k = int(np.flatnonzero(~(length > 0.0))[0])
+                raise ValueError(f"slide lines: FE surface segment {k} (global nodes "
+                                 f"{gids[seg[k]].tolist()}) has zero length")
             ns = seg.shape[0]
-            s2 = np.stack([np.arange(ns), ns + np.arange(ns)], axis=1)
-            # Candidate (particle, segment) pairs from a Verlet list over the segments'
-            # midpoints, kept while the FE surface is the same one.
-            radius = contact_search_radius(length, np.array([2.0 * R]))
-            pairs = self._slide_pairs.pairs(P.x, 0.5 * (shifted[:ns] + shifted[ns:]), radius,
-                                            key=self._segments_version)
-            hits = find_contacts(P.x, s2, shifted, max_depth=2.0 * R, candidates=pairs)
-            if hits.slave.size == 0:
+            # Candidate (particle, segment) pairs from a Verlet list over the pushed-out
+            # segments' midpoints, kept while the FE surface is the same one.
+            radius = float(np.hypot((0.5 + XI_TOL_DEFAULT) * length.max(), 2.0 * R)) * (
+                1.0 + 1e-12)  # contact_search_radius with the depth limit 2R
+            ps, ks = self._slide_pairs.pairs(P.x, mid, radius, key=self._segments_version)
+            s2 = self._shifted_pairs(ns)
+            best_k, _, best_d = _best_contacts(ps, ks, P.x, s2, shifted, np.full(ns, 2.0 * R),
+                                               XI_TOL_DEFAULT, np.full(P.n, -1, np.int64))
+            if not (best_k >= 0).any():
                 return
-            # Centre within its own radius outside the segment (d_true ≤ 0), or inside.
-            d_true = hits.depth - R
-            near = hits.depth >= R - reach[hits.slave]
-            inside = self._particles_in_cells()[hits.slave]
-            keep = ((d_true <= 0.0) & near) | inside
-            if not keep.any():
+            # Centre within its own radius outside the segment, or inside an active cell.
+            inside = self._particles_in_cells()
+            move = bool(self.settings.slide_positions)
+            px, pv = P.x, P.v  # views of the particle buffers, corrected in place
+            status, sl, sg, energy = _particle_slide_kernel(
+                px, pv, P.m, reach, R, best_k, best_d, inside, self._wall_points,
+                self._wall_normals, nodes.x, nodes.v, nodes.m, seg, nrm, move)
+            if status >= 0:  # a massless point: report it as slide_line_apply does
+                xs = P.x[sl] - reach[sl, None] * nrm[sg]
+                ms = np.where(self._particle_on_wall(sl), np.inf, P.m[sl])
+                _check_masses(ms, nodes.m, np.arange(sl.size), seg[sg, 0], seg[sg, 1], xs,
+                              nodes.x)
+            if status < -1:
+                k = -2 - status
+                raise ValueError(f"slide lines: pair {k} (particle {int(sl[k])}, segment "
+                                 f"{int(sg[k])}) is degenerate: zero-length segment or no "
+                                 f"movable point; pairs 0..{k - 1} were applied")
+            if sl.size == 0:
                 return
-            sl, sg = hits.slave[keep], hits.segment[keep]
-            # Each pair gets its own slave: the particle's centre moved in by its radius.
-            off = reach[sl, None] * nrm[sg]
-            xs = P.x[sl] - off
-            vs = P.v[sl].copy()
-            ms = np.where(self._particle_on_wall(sl), np.inf, P.m[sl])
-            xm, vm = nodes.x.copy(), nodes.v.copy()
-            energy, _ = slide_line_apply(xs, vs, ms, xm, vm, nodes.m, np.arange(sl.size),
-                                         seg, sg)
-            v = P.v.copy()
-            v[sl] = vs
-            P.v = v
-            if self.settings.slide_positions:
-                x = P.x.copy()
-                x[sl] = xs + off
-                P.x = x
-            else:
-                xm = nodes.x
-            scatter_nodes(fe, nodes, xm, vm)
+            scatter_nodes(fe, nodes, nodes.x, nodes.v)
             fe.v[fe.fixed] = 0.0
             self.booked_particles["slide_line"] += float(energy.sum())
             self.slide_line_pairs += int(sl.size)
+
+    def _shifted_pairs(self, ns: int) -> np.ndarray:
+        """Segment k of the pushed-out surface joins end points k and ns + k."""
+        if getattr(self, "_s2", None) is None or self._s2.shape[0] != ns:
+            self._s2 = np.stack([np.arange(ns), ns + np.arange(ns)], axis=1)
+        return self._s2
 
     def _body_surface_segments(self):
         """Collective. The contact surface between FE bodies: boundary segments of the

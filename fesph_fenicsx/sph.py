@@ -871,6 +871,59 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
         return pi, pj
 
     @_nb.njit(cache=True)
+    def _extend_loop(x, v, h, m, rho, c, sdev, p, q, xg, vg, hg, mg, rhog, cg, sdevg, pg,
+                     qg, mirror_real, mirror_ghost, axi, r_min_factor):  # pragma: no cover
+        """The extended arrays of :func:`compute_rates` (real, mirrored real, ghost,
+        mirrored ghost) in one pass, as :func:`_extended_numpy` builds them; and the real
+        particles' Cauchy stress."""
+        n, ng = x.shape[0], xg.shape[0]
+        nmr, nmg = mirror_real.shape[0], mirror_ghost.shape[0]
+        N = n + nmr + ng + nmg
+        xe = np.empty((N, 2))
+        ve = np.empty((N, 2))
+        he = np.empty(N)
+        Ve = np.empty(N)
+        rhoe = np.empty(N)
+        ce = np.empty(N)
+        se = np.empty((N, 3))
+        sig = np.empty((n, 3, 3))
+        for part in range(2):
+            if part == 0:
+                xs, vs, hs, ms, rs, cs, ss, ps, qs = x, v, h, m, rho, c, sdev, p, q
+                k0, kn, mir, km = 0, n, mirror_real, n
+            else:
+                xs, vs, hs, ms, rs, cs, ss, ps, qs = xg, vg, hg, mg, rhog, cg, sdevg, pg, qg
+                k0, kn, mir, km = n + nmr, ng, mirror_ghost, n + nmr + ng
+            for i in range(kn):
+                k = k0 + i
+                xe[k, 0], xe[k, 1] = xs[i, 0], xs[i, 1]
+                ve[k, 0], ve[k, 1] = vs[i, 0], vs[i, 1]
+                he[k] = hs[i]
+                if axi:
+                    Ve[k] = ms[i] / (_TWO_PI * max(xs[i, 0], r_min_factor * hs[i]) * rs[i])
+                else:
+                    Ve[k] = ms[i] / rs[i]
+                rhoe[k] = rs[i]
+                ce[k] = cs[i]
+                ptot = ps[i] + qs[i]
+                se[k, 0] = ss[i, 0, 0] - ptot
+                se[k, 1] = ss[i, 1, 1] - ptot
+                se[k, 2] = ss[i, 0, 1]
+                if part == 0:
+                    for a in range(3):
+                        for b in range(3):
+                            sig[i, a, b] = ss[i, a, b]
+                        sig[i, a, a] -= ptot
+            for j in range(mir.shape[0]):  # mirrors: r, v_r and σ_rz change sign
+                i, k, src = mir[j], km + j, k0 + mir[j]
+                xe[k, 0], xe[k, 1] = -xe[src, 0], xe[src, 1]
+                ve[k, 0], ve[k, 1] = -ve[src, 0], ve[src, 1]
+                he[k], Ve[k], rhoe[k], ce[k] = he[src], Ve[src], rhoe[src], ce[src]
+                se[k, 0], se[k, 1], se[k, 2] = se[src, 0], se[src, 1], -se[src, 2]
+        mpe = rhoe * Ve
+        return xe, ve, he, Ve, rhoe, ce, se, mpe, sig
+
+    @_nb.njit(cache=True)
     def _active_pairs_loop(pi, pj, xe, he, support):  # pragma: no cover
         """NeighbourSearch.active_pairs in one compiled pass (same pairs, same order)."""
         m = pi.shape[0]
@@ -1123,6 +1176,46 @@ def _finish_numba(S: _PairSums, x: Array, v: Array, h: Array, rho: Array, sig: A
                         float(opt.axis_blend), float(opt.cond_tol), corrected)
 
 
+def _f64c(a) -> Array:
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
+def _extended_numpy(particles: ParticleSet, g: GhostSet | None, search: NeighbourSearch,
+                    mode: GeometryMode, r_min_factor: float):
+    """Extended arrays of :func:`compute_rates` (real, mirrored real, ghost, mirrored
+    ghost): x, v, h, planar volume V, ρ, c, in-plane σ (rr, zz, rz), planar mass m′ = ρV;
+    and the real particles' Cauchy stress. The NumPy reference of ``_extend_loop``."""
+    x, v, h, rho = particles.x, particles.v, particles.h, particles.rho
+    V = planar_volume(particles.m, rho, x, mode, r_min_factor * h)
+    sig = particles.cauchy()
+    s3 = _in_plane(sig)
+    if g is None:
+        xg, hg, vg, Vg, rhog, cg, s3g = (np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2)),
+                                         np.zeros(0), np.zeros(0), np.zeros(0),
+                                         np.zeros((0, 3)))
+    else:
+        xg, hg = _f64c(g.x), _f64c(g.h)
+        vg, rhog, cg = _f64c(g.v), _f64c(g.rho), _f64c(g.c)
+        Vg = planar_volume(_f64c(g.m), rhog, xg, mode, r_min_factor * hg)
+        s3g = _in_plane(g.cauchy())
+    ext = search.extended
+    xe = ext(x, xg, "position")
+    ve = ext(v, vg, "vector")
+    he = ext(h, hg, "scalar")
+    Ve = ext(V, Vg, "scalar")
+    rhoe = ext(rho, rhog, "scalar")
+    ce = ext(particles.c, cg, "scalar")
+    se = ext(s3, s3g, "scalar")
+    n, ng = x.shape[0], xg.shape[0]
+    nmr, nmg = search.mirror_real.shape[0], search.mirror_ghost.shape[0]
+    if nmr:
+        se[n:n + nmr, 2] *= -1.0  # σ_rz → −σ_rz on mirrors
+    if nmg:
+        se[n + nmr + ng:, 2] *= -1.0
+    mpe = rhoe * Ve  # planar mass m′ = ρV (kg/m² per radian... i.e. m/(2πr)); plane: m
+    return xe, ve, he, Ve, rhoe, ce, se, mpe, sig
+
+
 def compute_rates(particles: ParticleSet, mode: GeometryMode,
                   options: SPHOptions | None = None, ghosts: GhostSet | None = None,
                   search: NeighbourSearch | None = None) -> Rates:
@@ -1166,33 +1259,18 @@ def compute_rates(particles: ParticleSet, mode: GeometryMode,
     rebuilt = search.update(x, h, mode, xg, hg, None if g is None else g.ids)
     # extended arrays
     t1 = time.perf_counter()
-    V = planar_volume(particles.m, rho, x, mode, opt.r_min_factor * h)
-    sig = particles.cauchy()
-    s3 = _in_plane(sig)
-    if g is None:
-        vg, Vg, rhog, cg, s3g = (np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0),
-                                 np.zeros((0, 3)))
+    if opt.backend == "numba" and HAVE_NUMBA:
+        gf = ((np.zeros((0, 2)),) * 2 + (np.zeros(0),) * 4 + (np.zeros((0, 3, 3)),)
+              + (np.zeros(0),) * 2) if g is None else (
+            xg, _f64c(g.v), hg, _f64c(g.m), _f64c(g.rho), _f64c(g.c), _f64c(g.sdev),
+            _f64c(g.p), _f64c(g.q))
+        xe, ve, he, Ve, rhoe, ce, se, mpe, sig = _extend_loop(
+            x, v, h, particles.m, rho, particles.c, particles.sdev, particles.p, particles.q,
+            *gf, search.mirror_real, search.mirror_ghost, axi, float(opt.r_min_factor))
     else:
-        vg = np.asarray(g.v, dtype=np.float64)
-        rhog = np.asarray(g.rho, dtype=np.float64)
-        cg = np.asarray(g.c, dtype=np.float64)
-        Vg = planar_volume(np.asarray(g.m, dtype=np.float64), rhog, xg, mode,
-                           opt.r_min_factor * hg)
-        s3g = _in_plane(g.cauchy())
-    ext = search.extended
-    xe = ext(x, xg, "position")
-    ve = ext(v, vg, "vector")
-    he = ext(h, hg, "scalar")
-    Ve = ext(V, Vg, "scalar")
-    rhoe = ext(rho, rhog, "scalar")
-    ce = ext(particles.c, cg, "scalar")
-    se = ext(s3, s3g, "scalar")
+        xe, ve, he, Ve, rhoe, ce, se, mpe, sig = _extended_numpy(particles, g, search, mode,
+                                                                 opt.r_min_factor)
     nmr, nmg = search.mirror_real.shape[0], search.mirror_ghost.shape[0]
-    if nmr:
-        se[n:n + nmr, 2] *= -1.0  # σ_rz → −σ_rz on mirrors
-    if nmg:
-        se[n + nmr + ng:, 2] *= -1.0
-    mpe = rhoe * Ve  # planar mass m′ = ρV (kg/m² per radian... i.e. m/(2πr)); plane: m
     corrected = opt.momentum_form == "corrected"
     art, wq0 = None, 0.0
     if opt.artificial_stress > 0.0:

@@ -389,3 +389,79 @@ def test_boundary_segments_after_deactivation(square_mesh, cell, expected):
             assert (a, b) not in after and (b, a) not in after
         else:
             assert (b, a) in after
+
+
+@pytest.mark.parametrize("move_positions", [False, True])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_particle_slide_pass_equals_search_then_correction(seed, move_positions):
+    """The compiled particle pass of the coupled slide lines (pushed-out segments, the
+    contact filter, wall-pinned particles, the sequential correction) gives the same
+    velocities and positions as find_contacts over the pushed-out surface followed by
+    slide_line_apply on the kept pairs, its readable composition."""
+    from fesph_fenicsx.interface import (
+        XI_TOL_DEFAULT,
+        _best_contacts,
+        _particle_slide_kernel,
+        shifted_segments,
+    )
+
+    rng = np.random.default_rng(seed)
+    # A wavy FE surface along y = 0 (body below), segments left to right: outward normal +y.
+    nn = 12
+    xn = np.stack([np.linspace(0.0, 11.0, nn), 0.2 * rng.standard_normal(nn)], axis=1)
+    seg = np.stack([np.arange(nn - 1), np.arange(1, nn)], axis=1)
+    vn = rng.standard_normal((nn, 2))
+    mn = rng.uniform(0.5, 2.0, nn)
+    n = 40
+    reach = rng.uniform(0.2, 0.4, n)
+    px = np.stack([rng.uniform(0.5, 10.5, n), rng.uniform(-0.5, 0.9, n)], axis=1)
+    pv = rng.standard_normal((n, 2)) - [0.0, 1.0]
+    pm = rng.uniform(0.5, 2.0, n)
+    inside = rng.uniform(size=n) < 0.2
+    wall_p, wall_n = np.array([[0.0, 0.0]]), np.array([[1.0, 0.0]])
+    px[:3, 0] = reach[:3] + 1e-12  # three particles touching the wall x = 0: infinite mass
+    R = float(reach.max())
+    ns = seg.shape[0]
+    length, nrm, shifted, _ = shifted_segments(xn, seg, R)
+    ref_len, _, ref_nrm = segment_geometry(seg, xn)
+    np.testing.assert_allclose(length, ref_len, rtol=1e-15)
+    np.testing.assert_allclose(nrm, ref_nrm, rtol=1e-15)
+    s2 = np.stack([np.arange(ns), ns + np.arange(ns)], axis=1)
+    # reference: search over the pushed-out surface, filter, correct
+    hits = find_contacts(px, s2, shifted, max_depth=2.0 * R)
+    keep = (((hits.depth - R) <= 0.0) & (hits.depth >= R - reach[hits.slave])
+            | inside[hits.slave])
+    sl, sg = hits.slave[keep], hits.segment[keep]
+    assert sl.size > 3
+    off = reach[sl, None] * nrm[sg]
+    xs, vs = px[sl] - off, pv[sl].copy()
+    on_wall = (px[sl, 0] - reach[sl]) <= 1e-9 * reach[sl]
+    ms = np.where(on_wall, np.inf, pm[sl])
+    xm, vm = xn.copy(), vn.copy()
+    e_ref, _ = slide_line_apply(xs, vs, ms, xm, vm, mn, np.arange(sl.size), seg, sg)
+    v_ref, x_ref = pv.copy(), px.copy()
+    v_ref[sl] = vs
+    if move_positions:
+        x_ref[sl] = xs + off
+    # compiled pass, with the candidates of all pairs
+    ps_, ks_ = np.repeat(np.arange(n), ns), np.tile(np.arange(ns), n)
+    best_k, _, best_d = _best_contacts(ps_, ks_, px, s2, shifted, np.full(ns, 2.0 * R),
+                                       XI_TOL_DEFAULT, np.full(n, -1, np.int64))
+    px2, pv2, xn2, vn2 = px.copy(), pv.copy(), xn.copy(), vn.copy()
+    status, sl2, sg2, e2 = _particle_slide_kernel(px2, pv2, pm, reach, R, best_k, best_d,
+                                                  inside, wall_p, wall_n, xn2, vn2, mn, seg,
+                                                  nrm, move_positions)
+    assert status == -1
+    assert np.array_equal(sl2, sl) and np.array_equal(sg2, sg)
+    assert np.array_equal(pv2, v_ref) and np.array_equal(vn2, vm)
+    assert np.array_equal(px2, x_ref)
+    assert np.array_equal(xn2, xm if move_positions else xn)
+    assert np.array_equal(e2, e_ref)
+    # a massless node on a contacted segment: reported before anything moves
+    mn0 = mn.copy()
+    mn0[seg[sg[0], 0]] = 0.0
+    px3, pv3, vn3 = px.copy(), pv.copy(), vn.copy()
+    status, *_ = _particle_slide_kernel(px3, pv3, pm, reach, R, best_k, best_d, inside,
+                                        wall_p, wall_n, xn.copy(), vn3, mn0, seg, nrm, True)
+    assert status == 0
+    assert np.array_equal(pv3, pv) and np.array_equal(vn3, vn) and np.array_equal(px3, px)

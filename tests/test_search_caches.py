@@ -8,12 +8,15 @@ import pytest
 from mpi4py import MPI
 from scipy.spatial import Delaunay
 
-from fesph_fenicsx import Settings, Simulation
+from fesph_fenicsx import Settings, Simulation, constitutive
 from fesph_fenicsx.cases import taylor_scene
 from fesph_fenicsx.conversion import points_in_triangles
 from fesph_fenicsx.interface import (
     VerletPairs,
     _cell_h,
+    _ghost_fields,
+    _inv_nu,
+    _max_cell_h,
     cell_centroids,
     contact_search_radius,
     find_contacts,
@@ -259,6 +262,31 @@ def test_ghost_search_covers_every_cell_in_a_particle_support(skin):
     assert sim.particles.n > 1  # more conversions came during the checked steps
     if skin is None:
         assert gs.n_builds - builds0 < steps // 2  # the list was reused on most steps
+
+
+def test_ghost_fields_match_the_numpy_reference():
+    """The compiled ghost data (node means, h of eq. 2, bulk sound speed) and the largest
+    ghost h equal their NumPy references on a deformed coupled Taylor mesh."""
+    sim = Simulation(taylor_scene(MPI.COMM_WORLD, 1),
+                     Settings(method="coupled", end_time=12e-6, rest_fraction=None))
+    for _ in range(120):
+        sim.step()
+    fe, hf = sim.fe, sim.settings.h_factor
+    c = np.flatnonzero(fe.active)[::3]
+    st, par = fe.state, fe.par
+    xg, vg, mg, rg, hg, cg = _ghost_fields(fe.x, fe.v, fe.cells, c, fe.cell_mass, st.rho,
+                                           st.p, fe.area0, par.rho0, par.c0, par.s,
+                                           par.gamma0, hf, _inv_nu(fe))
+    assert np.array_equal(xg, fe.node_mean(fe.x, c))
+    assert np.array_equal(vg, fe.node_mean(fe.v, c))
+    assert np.array_equal(mg, fe.cell_mass[c]) and np.array_equal(rg, st.rho[c])
+    # pow in LLVM and in NumPy may round differently: 2 ulp
+    np.testing.assert_allclose(hg, _cell_h(fe, c, hf), rtol=4e-16, atol=0.0)
+    assert np.array_equal(cg, constitutive.bulk_sound_speed(st.rho[c], st.p[c], par.take(c)))
+    act = np.flatnonzero(fe.active)
+    np.testing.assert_allclose(
+        _max_cell_h(fe.area0, par.rho0, st.rho, fe.active, hf, _inv_nu(fe)),
+        _cell_h(fe, act, hf).max(), rtol=4e-16)
 
 
 # --------------------------------------------------------------------------------------------

@@ -278,6 +278,38 @@ def test_backends_agree(mode):
             np.testing.assert_allclose(u, w, atol=1.0e-11 * np.abs(u).max(), err_msg=name)
 
 
+def test_extended_arrays_compiled_equal_numpy(mode):
+    """The compiled builder of the extended arrays (real, mirrors, ghosts, mirrored ghosts)
+    gives bit for bit the NumPy reference's arrays, with mirrors of both kinds present."""
+    ps = make_block(mode, seed=8, random_state=True)
+    real = ps.x[:, 1] < 5 * DX
+    sl, gi = np.flatnonzero(real), np.flatnonzero(~real)
+    sub = sph.ParticleSet()
+    sub.append(m=ps.m[sl], rho=ps.rho[sl], rho0=ps.rho0[sl], x=ps.x[sl], v=ps.v[sl],
+               h=ps.h[sl], h0=ps.h0[sl], sdev=ps.sdev[sl], p=ps.p[sl], q=ps.q[sl], c=ps.c[sl])
+    ghosts = sph.GhostSet(x=ps.x[gi], v=ps.v[gi], m=ps.m[gi], rho=ps.rho[gi], h=ps.h[gi],
+                          c=ps.c[gi], sdev=ps.sdev[gi], p=ps.p[gi], q=ps.q[gi], ids=gi)
+    opt = sph.SPHOptions()
+    for g in (None, ghosts):
+        search = sph.NeighbourSearch(support=opt.support, skin=opt.skin)
+        xg = np.zeros((0, 2)) if g is None else g.x
+        hg = np.zeros(0) if g is None else g.h
+        search.update(sub.x, sub.h, mode, xg, hg, None if g is None else g.ids)
+        if mode == "axisymmetric":
+            assert search.mirror_real.size and (g is None or search.mirror_ghost.size)
+        ref = sph._extended_numpy(sub, g, search, mode, opt.r_min_factor)
+        gf = ((np.zeros((0, 2)),) * 2 + (np.zeros(0),) * 4 + (np.zeros((0, 3, 3)),)
+              + (np.zeros(0),) * 2) if g is None else tuple(
+            np.ascontiguousarray(a, dtype=np.float64)
+            for a in (g.x, g.v, g.h, g.m, g.rho, g.c, g.sdev, g.p, g.q))
+        got = sph._extend_loop(sub.x, sub.v, sub.h, sub.m, sub.rho, sub.c, sub.sdev, sub.p,
+                               sub.q, *gf, search.mirror_real, search.mirror_ghost,
+                               mode == "axisymmetric", opt.r_min_factor)
+        names = ("x", "v", "h", "V", "rho", "c", "s3", "m'", "sigma")
+        for name, a, b in zip(names, ref, got):
+            assert a.shape == b.shape and np.array_equal(a, b), (name, g is None)
+
+
 def test_ghosts_give_but_do_not_receive(mode):
     """Splitting a block into real particles and ghosts leaves the real particles' rates."""
     ps = make_block(mode, seed=7, random_state=True)
