@@ -45,7 +45,6 @@ nodes of active cells, so a zero nodal mass there is a bug upstream.
 
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import numba
@@ -643,11 +642,14 @@ class VerletPairs:
         return self.a, self.b
 
 
-def _max_displacement(x: Array, x0: Array) -> float:
-    if x.shape[0] == 0:
-        return 0.0
-    d = x - x0
-    return math.sqrt(float(np.max(np.einsum("ni,ni->n", d, d))))
+@numba.njit(cache=True)
+def _max_displacement(x, x0):  # pragma: no cover
+    """max |x − x0| over the rows (0 for none), m."""
+    d2 = 0.0
+    for i in range(x.shape[0]):
+        dx, dy = x[i, 0] - x0[i, 0], x[i, 1] - x0[i, 1]
+        d2 = max(d2, dx * dx + dy * dy)
+    return np.sqrt(d2)
 
 
 @numba.njit(cache=True)
@@ -687,6 +689,63 @@ def points_in_cells(pts, x, cells, pt, cell, tol=-1e-12):  # pragma: no cover
         if l1 >= tol and l2 >= tol and 1.0 - l1 - l2 >= tol:
             inside[p] = True
     return inside
+
+
+@numba.njit(cache=True)
+def points_in_active_cells(pts, x, cells, active, tol=-1e-12):  # pragma: no cover
+    """Whether each point lies in (or on) an active triangle: :func:`points_in_cells` with
+    every active cell a candidate, found by sweeping each cell's bounding box over the
+    points sorted by their first coordinate (O(cells · log points + matches))."""
+    k = pts.shape[0]
+    inside = np.zeros(k, dtype=np.bool_)
+    if k == 0:
+        return inside
+    order = np.argsort(pts[:, 0])
+    xs = pts[order, 0]
+    pair_pt = np.zeros(1, dtype=np.int64)
+    pair_cell = np.zeros(1, dtype=np.int64)
+    for c in range(cells.shape[0]):
+        if not active[c]:
+            continue
+        a, b, d = cells[c, 0], cells[c, 1], cells[c, 2]
+        x0 = min(x[a, 0], x[b, 0], x[d, 0])
+        x1 = max(x[a, 0], x[b, 0], x[d, 0])
+        y0 = min(x[a, 1], x[b, 1], x[d, 1])
+        y1 = max(x[a, 1], x[b, 1], x[d, 1])
+        pad = 1e-9 * max(x1 - x0, y1 - y0)
+        lo = np.searchsorted(xs, x0 - pad)
+        hi = np.searchsorted(xs, x1 + pad, side="right")
+        for q in range(lo, hi):
+            p = order[q]
+            if inside[p] or pts[p, 1] < y0 - pad or pts[p, 1] > y1 + pad:
+                continue
+            pair_pt[0], pair_cell[0] = p, c
+            if points_in_cells(pts, x, cells, pair_pt, pair_cell, tol)[p]:
+                inside[p] = True
+    return inside
+
+
+@numba.njit(cache=True)
+def any_point_within(q, pts, dist):  # pragma: no cover
+    """For each query point q[i]: is some point of ``pts`` closer than ``dist`` (m)? A sweep
+    over the points sorted by their first coordinate (O((q + pts) log pts + matches))."""
+    k = q.shape[0]
+    out = np.zeros(k, dtype=np.bool_)
+    if k == 0 or pts.shape[0] == 0:
+        return out
+    order = np.argsort(pts[:, 0])
+    xs = pts[order, 0]
+    d2 = dist * dist
+    for i in range(k):
+        lo = np.searchsorted(xs, q[i, 0] - dist)
+        hi = np.searchsorted(xs, q[i, 0] + dist, side="right")
+        for j in range(lo, hi):
+            p = order[j]
+            dx, dy = pts[p, 0] - q[i, 0], pts[p, 1] - q[i, 1]
+            if dx * dx + dy * dy < d2:
+                out[i] = True
+                break
+    return out
 
 
 def boundary_segments(cells: npt.ArrayLike, active: npt.ArrayLike | None = None,
@@ -995,13 +1054,22 @@ def ghost_reaction(fe, ghosts, ghost_force: Array) -> Array:
     out = np.zeros((fe.n_nodes, 2))
     if ghosts is None or len(ghosts) == 0:
         return out
-    owner, local = ghost_owner(ghosts.ids)
-    mine = owner == fe.comm.rank
-    cells = local[mine]
-    nodes = fe.cells[cells]
-    f = ghost_force[mine] / 3.0  # the ghost sits at the centroid: φ_a = 1/3 each
-    for a in range(3):
-        for comp in range(2):
-            out[:, comp] += np.bincount(nodes[:, a], weights=f[:, comp],
-                                        minlength=fe.n_nodes)
+    _ghost_reaction_kernel(np.asarray(ghosts.ids, dtype=np.int64), int(fe.comm.rank),
+                           _GHOST_CELL_BITS, fe.cells,
+                           np.ascontiguousarray(ghost_force, dtype=np.float64), out)
     return out
+
+
+@numba.njit(cache=True)
+def _ghost_reaction_kernel(ids, rank, bits, cells, force, out):  # pragma: no cover
+    """Add a third of each of this rank's ghosts' force to its cell's nodes (the ghost sits
+    at the centroid: φ_a = 1/3 each)."""
+    mask = (1 << bits) - 1
+    for g in range(ids.shape[0]):
+        if ids[g] >> bits != rank:
+            continue
+        c = ids[g] & mask
+        fx, fy = force[g, 0] / 3.0, force[g, 1] / 3.0
+        for a in range(3):
+            out[cells[c, a], 0] += fx
+            out[cells[c, a], 1] += fy

@@ -34,14 +34,14 @@ from .interface import (
     _best_contacts,
     _check_masses,
     _particle_slide_kernel,
-    cell_centroids,
+    any_point_within,
     contact_search_radius,
     fe_ghosts,
     find_contacts,
     gather_nodes,
     ghost_reaction,
     owned_nodes_among,
-    points_in_cells,
+    points_in_active_cells,
     scatter_nodes,
     segment_geometry,
     shifted_segments,
@@ -226,7 +226,6 @@ class Simulation:
                                      ).reshape(-1, 2)
         self._wall_normals = np.array([w.normal for w in scene.walls], dtype=np.float64
                                       ).reshape(-1, 2)
-        self._cell_pairs = VerletPairs()  # particle–cell candidates for "inside a cell"
         self.conversions = 0
         self.slide_line_pairs = 0
         self.history_measures = history_measures
@@ -600,11 +599,8 @@ class Simulation:
         for w in self.walls:
             on |= (x - np.asarray(w.point)) @ np.asarray(w.normal) <= self._wall_tol
         if P.n:
-            from scipy.spatial import cKDTree
-
-            d, _ = cKDTree(P.x).query(x, distance_upper_bound=float(
-                2.0 * self.particle_radius().max()))
-            on |= np.isfinite(d)
+            on |= any_point_within(np.ascontiguousarray(x), P.x,
+                                   float(2.0 * self.particle_radius().max()))
         surf = np.zeros(fe.n_nodes, dtype=bool)
         surf[idx] = on
         return surf
@@ -719,10 +715,17 @@ class Simulation:
             s2 = self._shifted_pairs(ns)
             best_k, _, best_d = _best_contacts(ps, ks, P.x, s2, shifted, np.full(ns, 2.0 * R),
                                                XI_TOL_DEFAULT, np.full(P.n, -1, np.int64))
-            if not (best_k >= 0).any():
+            hit = best_k >= 0
+            if not hit.any():
                 return
-            # Centre within its own radius outside the segment, or inside an active cell.
-            inside = self._particles_in_cells()
+            # Centre within its own radius outside the segment, or inside an active cell:
+            # the cell test is needed only where the distance does not decide (the same
+            # particles on every rank: nodes and particles are replicated here).
+            by_distance = (best_d - R <= 0.0) & (best_d >= R - reach)
+            inside = np.zeros(P.n, dtype=bool)
+            ask = np.flatnonzero(hit & ~by_distance)
+            if ask.size:
+                inside[ask] = self._particles_in_cells(ask)
             move = bool(self.settings.slide_positions)
             px, pv = P.x, P.v  # views of the particle buffers, corrected in place
             status, sl, sg, energy = _particle_slide_kernel(
@@ -839,18 +842,12 @@ class Simulation:
             self.body_contact_pairs += pairs
             self._contact_gids = gids[np.unique(np.concatenate(touched))]
 
-    def _particles_in_cells(self) -> np.ndarray:
-        """Collective. Whether each particle's centre lies inside an active FE cell (of any
-        rank). Candidates: cells whose centroid is within the largest centroid–vertex
-        distance of the particle (a Verlet list, rank-local)."""
+    def _particles_in_cells(self, idx: np.ndarray) -> np.ndarray:
+        """Collective. Whether the centres of particles ``idx`` lie inside an active FE cell
+        (of any rank)."""
         fe, P = self.fe, self.particles
-        act = np.flatnonzero(fe.active)
-        inside = np.zeros(P.n, dtype=bool)
-        if act.size:
-            cen, size = cell_centroids(fe.x, fe.cells, act)
-            pt, cell = self._cell_pairs.pairs(P.x, cen, size * (1.0 + 1e-9),
-                                              key=self._segments_version)
-            inside = points_in_cells(P.x, fe.x, fe.cells, pt, act[cell])
+        inside = points_in_active_cells(np.ascontiguousarray(P.x[idx]), fe.x, fe.cells,
+                                        fe.active)
         if self.comm.size > 1:
             flags = inside.astype(np.uint8)
             self.comm.Allreduce(MPI.IN_PLACE, flags, op=MPI.MAX)

@@ -470,6 +470,10 @@ class NeighbourSearch:
                      h_ghost: Array) -> bool:
         if key != self._key:
             return True
+        if HAVE_NUMBA:
+            return bool(_needs_build_loop(x_real, self._x_real0, h_real, self._reach_real,
+                                          x_ghost, self._x_ghost0, h_ghost, self._reach_ghost,
+                                          float(self.support), float(self.radius)))
         d2 = 0.0
         if x_real.shape[0]:
             d = x_real - self._x_real0
@@ -922,6 +926,27 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
                 se[k, 0], se[k, 1], se[k, 2] = se[src, 0], se[src, 1], -se[src, 2]
         mpe = rhoe * Ve
         return xe, ve, he, Ve, rhoe, ce, se, mpe, sig
+
+    @_nb.njit(cache=True)
+    def _needs_build_loop(xr, xr0, hr, reach_r, xg, xg0, hg, reach_g, support,
+                          radius):  # pragma: no cover
+        """NeighbourSearch._needs_build past the key check, in one pass."""
+        d2r, hr_max, slack_r = _motion_bounds(xr, xr0, hr, reach_r, support)
+        d2g, hg_max, slack_g = _motion_bounds(xg, xg0, hg, reach_g, support)
+        dmax2 = 2.0 * np.sqrt(max(d2r, d2g))
+        return (dmax2 + support * max(hr_max, hg_max) > radius
+                or dmax2 > min(slack_r, slack_g))
+
+    @_nb.njit(cache=True)
+    def _motion_bounds(x, x0, h, reach, support):  # pragma: no cover
+        """(max |x − x0|², max h, min (reach − κh)) over the points."""
+        d2, hmax, slack = 0.0, 0.0, np.inf
+        for i in range(x.shape[0]):
+            dx, dy = x[i, 0] - x0[i, 0], x[i, 1] - x0[i, 1]
+            d2 = max(d2, dx * dx + dy * dy)
+            hmax = max(hmax, h[i])
+            slack = min(slack, reach[i] - support * h[i])
+        return d2, hmax, slack
 
     @_nb.njit(cache=True)
     def _active_pairs_loop(pi, pj, xe, he, support):  # pragma: no cover

@@ -17,9 +17,11 @@ from fesph_fenicsx.interface import (
     _ghost_fields,
     _inv_nu,
     _max_cell_h,
+    any_point_within,
     cell_centroids,
     contact_search_radius,
     find_contacts,
+    points_in_active_cells,
     points_in_cells,
     segment_geometry,
 )
@@ -214,6 +216,37 @@ def test_points_in_cells_matches_points_in_triangles(random_triangles):
     cen, size = cell_centroids(x, cells, idx)
     pt, k = VerletPairs().pairs(pts, cen, size * (1.0 + 1e-9))
     np.testing.assert_array_equal(points_in_cells(pts, x, cells, pt, idx[k]), ref)
+
+
+def test_points_in_active_cells_matches_all_pairs(random_triangles):
+    """points_in_active_cells (the bounding-box sweep over sorted points) gives the
+    all-pairs points_in_cells answer over the active cells, vertices and edge midpoints
+    (points on cell boundaries) included."""
+    x, cells, rng = random_triangles
+    edge_mid = 0.5 * (x[cells[:, 0]] + x[cells[:, 1]])
+    pts = np.ascontiguousarray(np.concatenate(
+        [rng.uniform(-0.2, 1.2, (500, 2)), x, edge_mid]), dtype=np.float64)
+    n_p = pts.shape[0]
+    for keep in (1.0, 0.6, 0.0):
+        active = rng.uniform(size=cells.shape[0]) < keep
+        act = np.flatnonzero(active).astype(np.int64)
+        pt = np.repeat(np.arange(n_p, dtype=np.int64), act.size)
+        cell = np.tile(act, n_p)
+        ref = points_in_cells(pts, x, cells, pt, cell)
+        got = points_in_active_cells(pts, x, cells, active)
+        np.testing.assert_array_equal(got, ref)
+        assert keep == 0.0 or 0 < ref.sum() < n_p
+    assert points_in_active_cells(np.zeros((0, 2)), x, cells, active).shape == (0,)
+
+
+def test_any_point_within_matches_brute_force():
+    rng = np.random.default_rng(SEED + 5)
+    pts = rng.uniform(0.0, 1.0, (300, 2))
+    q = rng.uniform(-0.1, 1.1, (400, 2))
+    for dist in (0.0, 0.01, 0.05, 2.0):
+        d = np.linalg.norm(q[:, None, :] - pts[None, :, :], axis=2)
+        np.testing.assert_array_equal(any_point_within(q, pts, dist), (d < dist).any(axis=1))
+    assert not any_point_within(q, np.zeros((0, 2)), 1.0).any()
 
 
 # --------------------------------------------------------------------------------------------

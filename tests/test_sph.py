@@ -193,6 +193,29 @@ def test_neighbour_list_complete_while_individual_h_grow(mode):
     assert 0 < reused < 30 and search.n_builds > 1
 
 
+def test_reuse_decision_compiled_equals_numpy(mode, monkeypatch):
+    """The compiled reuse test of the neighbour list takes the NumPy test's decisions
+    step for step over a random walk of moves and growing h."""
+    decisions = []
+    for compiled in (True, False):
+        monkeypatch.setattr(sph, "HAVE_NUMBA", compiled)
+        rng = np.random.default_rng(12)
+        n, ng = 200, 30
+        x = rng.uniform(0.0, 2.0e-2, (n, 2))
+        h = np.where(rng.uniform(size=n) < 0.1, 1.5e-3, 0.5e-3)
+        xg, hg = rng.uniform(0.0, 2.0e-2, (ng, 2)), np.full(ng, 0.5e-3)
+        search = sph.NeighbourSearch(support=2.0, skin=0.2)
+        got = []
+        for _ in range(40):
+            got.append(search.update(x, h, mode, xg, hg))
+            x = np.abs(x + rng.normal(0.0, 0.02e-3, x.shape))
+            xg = xg + rng.normal(0.0, 0.02e-3, xg.shape)
+            h = np.where((rng.uniform(size=n) < 0.2) & (h < 1e-3), h * 1.1, h)
+        decisions.append(got)
+    assert decisions[0] == decisions[1]
+    assert 1 < sum(decisions[0]) < 40
+
+
 # ------------------------------------------------------------------------------ gradient
 
 
