@@ -117,7 +117,23 @@ def check_compression(rho: Array, par: PointParameters) -> None:
 
 
 def pressure(rho: Array, e: Array, par: PointParameters) -> Array:
-    """Mie–Grüneisen pressure p(ρ, e) in Pa (ALGORITHM.md §2.1)."""
+    """Mie–Grüneisen pressure p(ρ, e) in Pa (ALGORITHM.md §2.1).
+
+    Compiled (:func:`_pressure_kernel`); :func:`pressure_numpy` is the NumPy reference.
+
+    Raises:
+        EOSLimitError: a density past the Mie–Grüneisen limit (or ≤ 0), naming the point.
+    """
+    shape, args = _points(rho, e, par.rho0, par.c0, par.s, par.gamma0)
+    out, bad = _pressure_kernel(*args)
+    if bad >= 0:
+        check_compression(_f64(rho), par)  # raises the EOSLimitError for point `bad`
+        raise AssertionError("unreachable: the kernel and check_compression disagree")
+    return out.reshape(shape)
+
+
+def pressure_numpy(rho: Array, e: Array, par: PointParameters) -> Array:
+    """:func:`pressure` in NumPy, the readable reference."""
     check_compression(rho, par)
     eta = 1.0 - par.rho0 / rho
     p_ref, _ = cold_pressure(eta, par.rho0, par.c0, par.s, par.gamma0)
@@ -146,6 +162,31 @@ def longitudinal_sound_speed(rho: Array, p: Array, par: PointParameters) -> Arra
     """c_L = √(c_b² + 4G/(3ρ)), m/s."""
     cb = bulk_sound_speed(rho, p, par)
     return np.sqrt(cb * cb + 4.0 * par.G / (3.0 * rho))
+
+
+def min_stable_step(rho: Array, p: Array, par: PointParameters, length: Array, v: Array
+                    ) -> float:
+    """min over points of length / (c_L + |v|), s (inf for no point): the particles' CFL
+    limit before the Courant number. Compiled; the NumPy form is
+    ``np.min(length / (longitudinal_sound_speed(rho, p, par) + |v|))``."""
+    if np.shape(rho)[0] == 0:
+        return math.inf
+    return float(_min_stable_step_kernel(_f64(rho), _f64(p), _f64(par.rho0), _f64(par.c0),
+                                         _f64(par.s), _f64(par.gamma0), _f64(par.G),
+                                         _f64(length), _f64(v)))
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _min_stable_step_kernel(rho, p, rho0, c0, s, gamma0, G, length, v):  # pragma: no cover
+    out = np.inf
+    for i in range(rho.shape[0]):
+        cb = bulk_sound_speed_point(rho[i], p[i], rho0[i], c0[i], s[i], gamma0[i])
+        cl = math.sqrt(cb * cb + 4.0 * G[i] / (3.0 * rho[i]))
+        speed = math.sqrt(v[i, 0] ** 2 + v[i, 1] ** 2)
+        dt = length[i] / (cl + speed)
+        if not dt >= out:  # a NaN wins, as with np.min
+            out = dt
+    return out
 
 
 def von_mises(sdev: Array) -> Array:
@@ -225,6 +266,21 @@ def cold_pressure_point(eta: float, rho0: float, c0: float, s: float, gamma0: fl
               / (den * den * den))
         return p_ref, dp
     return K0 * eta, K0
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _pressure_kernel(rho, e, rho0, c0, s, gamma0):  # pragma: no cover
+    """p per point as :func:`pressure_numpy` computes it, and the first point past the EOS
+    limit (1 − sη ≤ 0 or ρ ≤ 0), −1 if none."""
+    n = rho.shape[0]
+    out = np.empty(n)
+    for i in range(n):
+        eta = 1.0 - rho0[i] / rho[i]
+        if not (1.0 - s[i] * eta > 0.0) or not (rho[i] > 0.0):
+            return out, i
+        out[i] = cold_pressure_point(eta, rho0[i], c0[i], s[i], gamma0[i])[0] + (
+            gamma0[i] * rho0[i] * e[i])
+    return out, -1
 
 
 @numba.njit(cache=True, error_model="numpy")

@@ -443,6 +443,35 @@ def _particle_slide_kernel(px, pv, pm, reach, R, best_k, best_d, inside, wall_p,
 # --------------------------------------------------------------------------------------------
 
 
+@numba.njit(cache=True)
+def wall_velocity_constraint(x, v_old, v, mass, dt, reach, n_owned, wall_p,
+                             wall_n):  # pragma: no cover
+    """Rigid frictionless walls on point velocities (push, never pull), in place.
+
+    For each wall (point ``wall_p[w]``, unit normal ``wall_n[w]`` into the allowed side),
+    a point (a node, or a particle centre ``reach[i]`` from its surface; ``reach`` empty for
+    0) that would cross it in this step gets the normal velocity that puts it on the wall:
+    gap = max((x − p)·n − reach, 0), v·n ≥ −gap/dt. Returns the work the walls take out
+    of the first ``n_owned`` points, −Σ m Δv·(vⁿ⁻½ + vⁿ⁺½)/2, J.
+    """
+    removed = 0.0
+    for w in range(wall_p.shape[0]):
+        nx, ny = wall_n[w, 0], wall_n[w, 1]
+        for i in range(x.shape[0]):
+            r = reach[i] if reach.shape[0] else 0.0
+            gap = max((x[i, 0] - wall_p[w, 0]) * nx + (x[i, 1] - wall_p[w, 1]) * ny - r, 0.0)
+            vn = v[i, 0] * nx + v[i, 1] * ny
+            limit = -gap / dt
+            if vn < limit:
+                dvx, dvy = (limit - vn) * nx, (limit - vn) * ny
+                v[i, 0] += dvx
+                v[i, 1] += dvy
+                if i < n_owned:
+                    removed -= mass[i] * (dvx * 0.5 * (v_old[i, 0] + v[i, 0])
+                                          + dvy * 0.5 * (v_old[i, 1] + v[i, 1]))
+    return removed
+
+
 def rigid_wall_correct(x: npt.ArrayLike, v: npt.ArrayLike, m: npt.ArrayLike,
                        point: npt.ArrayLike, normal: npt.ArrayLike) -> WallResult:
     """Planar, frictionless rigid wall (an infinite-mass master, ALGORITHM.md §5.2).
@@ -912,10 +941,16 @@ class GhostSearch:
     R = (1 + skin) κ (max h_particle + max h_cell)/2 of a particle. The list is reused while
     2 d_max + κ (max h_particle + max h_cell)/2 ≤ R, d_max the largest displacement of a
     particle or of an FE node of this rank since the build (a centroid moves no more than
-    its nodes): then every cell that is now in a particle's support was a candidate. It is
-    rebuilt when the particles change in number or a candidate cell is deactivated.
-    Candidates outside every support have no pair in the SPH sums, so they change nothing
-    but the order of summation.
+    its nodes): then every cell that is now in a particle's support was a candidate.
+
+    Between builds the list follows the conversions instead of being rebuilt: deactivated
+    cells leave it (a ghost is an active cell), and particles appended at the end (converted
+    cells) bring the active cells within R of them at that moment, with their positions then
+    as their reference. A centroid may then have moved up to d_max since the build before
+    such a particle was placed, so the reuse test becomes 3 d_max + κ(…)/2 ≤ R until the next
+    build. Any other change of the particle set (a removal) rebuilds. Candidates outside
+    every support have no pair in the SPH sums, so they change nothing but the order of
+    summation (and not even that: the candidates stay sorted by cell).
 
     The decision is rank-local (each rank keeps its own cells); :func:`fe_ghosts` is the
     collective part.
@@ -926,9 +961,12 @@ class GhostSearch:
             raise ValueError(f"GhostSearch: 'skin' must be >= 0, got {skin!r}")
         self.skin = float(skin)
         self.n_builds = 0
+        self.n_appends = 0
         self.cells = np.zeros(0, dtype=np.int64)
         self._radius = -1.0
         self._n_particles = -1
+        self._ids = (-1, -1)  # ids of the first and last particle the list knows
+        self._grown = False  # particles were appended since the build
         self._xp0 = np.zeros((0, 2))
         self._xn0 = np.zeros((0, 2))
 
@@ -942,9 +980,17 @@ class GhostSearch:
         h_cell = _max_cell_h(fe.area0, fe.par.rho0, fe.state.rho, fe.active, float(h_factor),
                              _inv_nu(fe))
         reach = support * 0.5 * (float(P.h.max()) + h_cell)
-        if (P.n == self._n_particles and fe.active[self.cells].all()
-                and 2.0 * self._displacement(fe, P) + reach <= self._radius):
-            return self.cells
+        n0 = self._n_particles
+        known = (n0 > 0 and P.n >= n0
+                 and (int(P.id[0]), int(P.id[n0 - 1])) == self._ids)  # old ones in front
+        if known:
+            if P.n > n0:
+                self._append(fe, P, n0)
+            keep = fe.active[self.cells]
+            if not keep.all():
+                self.cells = self.cells[keep]
+            if (3.0 if self._grown else 2.0) * self._displacement(fe, P) + reach <= self._radius:
+                return self.cells
         act = np.flatnonzero(fe.active)
         self._radius = (1.0 + self.skin) * reach
         xc = fe.node_mean(fe.x, act)
@@ -954,8 +1000,22 @@ class GhostSearch:
         self._xn0 = fe.x.copy()
         self._xp0 = P.x.copy()
         self._n_particles = P.n
+        self._ids = (int(P.id[0]), int(P.id[P.n - 1]))
+        self._grown = False
         self.n_builds += 1
         return self.cells
+
+    def _append(self, fe, P, n0: int) -> None:
+        """Particles n0.. were appended: add the active cells within R of them."""
+        act = np.flatnonzero(fe.active)
+        near = any_point_within(fe.node_mean(fe.x, act), np.ascontiguousarray(P.x[n0:]),
+                                self._radius)
+        self.cells = np.union1d(self.cells, act[near])
+        self._xp0 = np.concatenate([self._xp0, P.x[n0:]])
+        self._n_particles = P.n
+        self._ids = (int(P.id[0]), int(P.id[P.n - 1]))
+        self._grown = True
+        self.n_appends += 1
 
     def _displacement(self, fe, P) -> float:
         return max(_max_displacement(P.x, self._xp0), _max_displacement(fe.x, self._xn0))
@@ -1037,8 +1097,9 @@ def fe_ghosts(fe, cells: IntArray, h_factor: float):
         return None
     cat = parts[0] if len(parts) == 1 else [np.concatenate([p[k] for p in parts])
                                             for k in range(10)]
-    return GhostSet(x=cat[0], v=cat[1], m=cat[2], rho=cat[3], h=cat[4], c=cat[5],
-                    sdev=cat[6], p=cat[7], q=cat[8], ids=np.asarray(cat[9], dtype=np.int64))
+    return GhostSet.of_checked_arrays(x=cat[0], v=cat[1], m=cat[2], rho=cat[3], h=cat[4],
+                                      c=cat[5], sdev=cat[6], p=cat[7], q=cat[8],
+                                      ids=np.asarray(cat[9], dtype=np.int64))
 
 
 def ghost_reaction(fe, ghosts, ghost_force: Array) -> Array:

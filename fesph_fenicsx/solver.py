@@ -46,12 +46,14 @@ from .interface import (
     segment_geometry,
     shifted_segments,
     slide_line_apply,
+    wall_velocity_constraint,
 )
 from .materials import PointParameters
 from .scene import Scene
 from .sph import NeighbourSearch, ParticleSet, SPHOptions, compute_rates
 
 METHODS = ("fe", "sph", "coupled")
+_NO_REACH = np.zeros(0)
 
 
 class InstabilityError(RuntimeError):
@@ -337,10 +339,8 @@ class Simulation:
             if P.n:
                 self._check_particles()
             if P.n and self._pending_error is None:
-                cL = constitutive.longitudinal_sound_speed(P.rho, P.p, self._particle_par())
-                length = P.h / s.h_factor
-                speed = np.sqrt((P.v**2).sum(axis=1))
-                dt_p = float(np.min(length / (cL + speed)))
+                dt_p = constitutive.min_stable_step(P.rho, P.p, self._particle_par(),
+                                                    P.h / s.h_factor, P.v)
             dt_local = min(dt_fe, dt_p)
             bad = (self._pending_error is not None or not np.isfinite(self.f).all()
                    or math.isnan(dt_local) or dt_local <= 0.0)
@@ -419,29 +419,18 @@ class Simulation:
         raise InstabilityError(f"run stopped at t = {self.t:.6e} s, step {self.n}: "
                                + "; ".join(msgs or ["non-finite time step"]))
 
-    def _wall_constraint(self, x, v_old, v, mass, dt, reach=0.0, n_owned=None) -> float:
-        """Rigid frictionless walls on point velocities (push, never pull).
-
-        A point (node, or particle centre ``reach`` from its surface) that would cross a
-        wall in this step gets the normal velocity that puts it on the wall. Returns the work
-        the walls take out (J, of the first ``n_owned`` points), −Σ mΔv·(vⁿ⁻½ + vⁿ⁺½)/2:
-        zero for a point resting on the wall, ½mv² for a point stopped dead.
-        """
-        removed = 0.0
-        for w in self.walls:
-            n = np.asarray(w.normal)
-            gap = np.maximum((x - np.asarray(w.point)) @ n - reach, 0.0)
-            vn = v @ n
-            limit = -gap / dt
-            hit = vn < limit
-            if hit.any():
-                idx = np.flatnonzero(hit)
-                dv = (limit[idx] - vn[idx])[:, None] * n
-                v[idx] += dv
-                work = -(mass[idx, None] * dv * 0.5 * (v_old[idx] + v[idx])).sum(axis=1)
-                own = idx < (x.shape[0] if n_owned is None else n_owned)
-                removed += float(work[own].sum())
-        return removed
+    def _wall_constraint(self, x, v_old, v, mass, dt, reach=None, n_owned=None) -> float:
+        """Rigid frictionless walls on point velocities (push, never pull), in place on
+        ``v``: :func:`~fesph_fenicsx.interface.wall_velocity_constraint` (a node, or a
+        particle centre ``reach`` from its surface). Returns the work the walls take out
+        (J, of the first ``n_owned`` points): zero for a point resting on the wall, ½mv² for
+        a point stopped dead."""
+        if not self.walls:
+            return 0.0
+        return float(wall_velocity_constraint(
+            x, v_old, v, mass, float(dt), _NO_REACH if reach is None else reach,
+            x.shape[0] if n_owned is None else int(n_owned), self._wall_points,
+            self._wall_normals))
 
     def step(self) -> None:
         """Collective. Advance by one time step.

@@ -350,6 +350,14 @@ class GhostSet:
     def __len__(self) -> int:
         return int(np.shape(self.x)[0])
 
+    @classmethod
+    def of_checked_arrays(cls, **fields) -> GhostSet:
+        """A GhostSet of arrays whose m, ρ, h are known to be > 0 (the FE cells' own state:
+        masses from ρ₀A₀, densities checked by the EOS), without the per-call checks."""
+        g = cls.__new__(cls)
+        g.__dict__.update(fields)
+        return g
+
     def cauchy(self) -> Array:
         return cauchy_stress(self.sdev, self.p, self.q)
 

@@ -161,6 +161,27 @@ def test_bulk_sound_speed_kernel_matches_numpy(material, eta_range):
                                constitutive.bulk_sound_speed_numpy(rho, 0.0, par), rtol=TOL)
 
 
+@pytest.mark.parametrize("eta_range", [(0.0, 0.5), (-0.3, 0.0)], ids=["compression", "tension"])
+def test_pressure_kernel_matches_numpy(material, eta_range):
+    """The compiled p(ρ, e) equals the NumPy reference (same operations), and a density
+    past the EOS limit raises the reference's error."""
+    m = material
+    rng = np.random.default_rng(4)
+    eta = rng.uniform(eta_range[0], eta_range[1] / m.s if eta_range[1] > 0 else 0.0, N)
+    rho = m.rho0 / (1.0 - eta)
+    e = rng.uniform(-1e5, 1e6, N)
+    par = params(m, N)
+    np.testing.assert_array_equal(constitutive.pressure(rho, e, par),
+                                  constitutive.pressure_numpy(rho, e, par))
+    rho_bad = rho.copy()
+    rho_bad[7] = m.rho0 / (1.0 - 1.01 / m.s)
+    with pytest.raises(constitutive.EOSLimitError) as err:
+        constitutive.pressure(rho_bad, e, par)
+    with pytest.raises(constitutive.EOSLimitError) as ref:
+        constitutive.pressure_numpy(rho_bad, e, par)
+    assert str(err.value) == str(ref.value) and err.value.index == 7
+
+
 def test_bulk_sound_speed_kernel_clips_and_propagates_nan():
     par = params(TAYLOR_STEEL, 3)
     rho = np.array([TAYLOR_STEEL.rho0, 0.5 * TAYLOR_STEEL.rho0, math.nan])

@@ -295,6 +295,7 @@ def test_ghost_search_covers_every_cell_in_a_particle_support(skin):
     assert sim.particles.n > 1  # more conversions came during the checked steps
     if skin is None:
         assert gs.n_builds - builds0 < steps // 2  # the list was reused on most steps
+        assert sim.comm.allreduce(gs.n_appends) > 0  # and followed conversions in between
 
 
 def test_ghost_fields_match_the_numpy_reference():
