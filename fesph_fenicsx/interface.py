@@ -919,6 +919,41 @@ def scatter_nodes(fe, nodes: GatheredNodes, x: Array, v: Array) -> None:
     fe.v[here] = v[pos[here]]
 
 
+class NodeExchange:
+    """Collective to build. :func:`gather_nodes` and :func:`scatter_nodes` for one fixed set
+    of nodes ``gids`` (sorted, unique), with the index maps worked out once: a gather then
+    moves only the nodes' values, a scatter writes them back through stored indices."""
+
+    def __init__(self, fe, gids: IntArray, mine: IntArray | None = None):
+        self.comm = fe.comm
+        self.gid = np.asarray(gids, dtype=np.int64)
+        self.mine = owned_nodes_among(fe, self.gid) if mine is None else mine
+        g = np.concatenate(allgather(fe.comm, fe.global_node[self.mine])).astype(np.int64)
+        self.order = np.argsort(g)
+        if not np.array_equal(g[self.order], self.gid):
+            raise ValueError("NodeExchange: the owners of the nodes do not cover gids")
+        pos = np.minimum(np.searchsorted(self.gid, fe.global_node), max(self.gid.size - 1, 0))
+        here = (self.gid[pos] == fe.global_node) if self.gid.size else np.zeros(0, bool)
+        self.local = np.flatnonzero(here)  # local nodes (owned and ghost) among gids
+        self.pos = pos[self.local]  # ... and their rows in the gathered arrays
+
+    def gather(self, fe) -> GatheredNodes:
+        """Collective. The nodes' current position, velocity and mass (global order)."""
+        m = self.mine
+        if self.comm.size == 1:
+            o = m[self.order]
+            return GatheredNodes(self.gid, fe.x[o], fe.v[o], fe.mass[o])
+        parts = self.comm.allgather((fe.x[m], fe.v[m], fe.mass[m]))
+        cat = [np.concatenate([p[k] for p in parts])[self.order] for k in range(3)]
+        return GatheredNodes(self.gid, np.ascontiguousarray(cat[0]),
+                             np.ascontiguousarray(cat[1]), np.ascontiguousarray(cat[2]))
+
+    def scatter(self, fe, x: Array, v: Array) -> None:
+        """Write gathered positions and velocities back into the rank's local nodes."""
+        fe.x[self.local] = x[self.pos]
+        fe.v[self.local] = v[self.pos]
+
+
 #: Ghost ids pack the owning rank above this many bits of the rank-local cell index.
 _GHOST_CELL_BITS = 40
 

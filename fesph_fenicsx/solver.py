@@ -30,6 +30,7 @@ from .interface import (
     XI_TOL_DEFAULT,
     BoundaryTracker,
     GhostSearch,
+    NodeExchange,
     VerletPairs,
     _best_contacts,
     _check_masses,
@@ -211,6 +212,7 @@ class Simulation:
             float(self.fe.area0.min(initial=math.inf)), op=MPI.MIN))
         self._segments = None
         self._segments_version = 0
+        self._exchange, self._exchange_version = None, -1  # node maps of the slide surface
         self._boundary_cache: dict[bool, tuple] = {}
         self._boundary: BoundaryTracker | None = None  # built on first use
         # Slide lines between FE bodies (ALGORITHM.md §5.2): only with two bodies or more.
@@ -686,7 +688,10 @@ class Simulation:
             gids, mine, seg = self._segments
             if seg.shape[0] == 0:
                 return
-            nodes = gather_nodes(fe, gids, mine)
+            if self._exchange is None or self._exchange_version != self._segments_version:
+                self._exchange = NodeExchange(fe, gids, mine)
+                self._exchange_version = self._segments_version
+            nodes = self._exchange.gather(fe)
             reach = self.particle_radius()
             R = float(reach.max())
             # Segments pushed out by the largest radius (each with its own two nodes).
@@ -732,7 +737,7 @@ class Simulation:
                                  f"movable point; pairs 0..{k - 1} were applied")
             if sl.size == 0:
                 return
-            scatter_nodes(fe, nodes, nodes.x, nodes.v)
+            self._exchange.scatter(fe, nodes.x, nodes.v)
             fe.v[fe.fixed] = 0.0
             self.booked_particles["slide_line"] += float(energy.sum())
             self.slide_line_pairs += int(sl.size)

@@ -346,3 +346,29 @@ def test_boundary_tracker_matches_a_fresh_boundary_for_random_regions():
     # The whole bar: 2·(7 + 47) boundary edges of the 7 × 47 quads.
     assert tracker.segments(np.ones(fe.n_cells, bool)).shape == (2 * (7 + 47), 2)
     assert n_all == 658
+
+
+def test_node_exchange_equals_gather_and_scatter_nodes():
+    """NodeExchange's stored maps move the same values as gather_nodes / scatter_nodes
+    (serial and distributed), for a random set of global nodes."""
+    from fesph_fenicsx.interface import NodeExchange, gather_nodes, scatter_nodes
+
+    comm = MPI.COMM_WORLD
+    fe = Simulation(taylor_scene(comm, 1), Settings(method="fe")).fe
+    rng = np.random.default_rng(SEED + 6)  # the same draw on every rank
+    n_global = comm.allreduce(fe.n_owned_nodes)
+    gids = np.unique(rng.choice(n_global, 60, replace=False)).astype(np.int64)
+    fe.v[:] = 0.0
+    fe.v[:, 0] = fe.global_node  # a node's value is its id: the same on every copy
+    ex = NodeExchange(fe, gids)
+    a, b = ex.gather(fe), gather_nodes(fe, gids)
+    for name in ("gid", "x", "v", "m"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    x_new, v_new = a.x + 1.0, a.v * 2.0
+    x0, v0 = fe.x.copy(), fe.v.copy()
+    ex.scatter(fe, x_new, v_new)
+    x1, v1 = fe.x.copy(), fe.v.copy()
+    fe.x[:], fe.v[:] = x0, v0
+    scatter_nodes(fe, b, x_new, v_new)
+    assert np.array_equal(fe.x, x1) and np.array_equal(fe.v, v1)
+    assert comm.allreduce(int((x1 != x0).any(axis=1).sum())) >= gids.size
