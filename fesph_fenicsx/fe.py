@@ -128,6 +128,37 @@ def _stable_time_step_kernel(x, cells, orientation, active, rho, p, rho0, c0, s,
     return best
 
 
+@numba.njit(cache=True, error_model="numpy")
+def _kinematics_kernel(x_old, x_new, v, cells, orientation, axisymmetric):
+    """D, W at the mid-step geometry, tr D, and the areas at x_new (see FESolid.kinematics)."""
+    x_mid = 0.5 * (x_old + x_new)
+    D, W = _velocity_gradient_kernel(x_mid, v, cells, axisymmetric)
+    n = cells.shape[0]
+    trD = np.empty(n)
+    for k in range(n):
+        trD[k] = D[k, 0, 0] + D[k, 1, 1] + D[k, 2, 2]
+    return D, W, trD, _area_kernel(x_new, cells, orientation)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _density_viscosity_kernel(x_new, cells, orientation, axisymmetric, active, cell_mass, rho,
+                              p, rho0, c0, s, gamma0, trD, Cq, Cl):
+    """ρⁿ⁺¹ of the active cells (the others keep ρ) and the bulk viscosity q of §2.3 with
+    l = √A at x_new and c_b of the state (see FESolid.density_and_viscosity)."""
+    vol = _volume_kernel(x_new, cells, axisymmetric)
+    lq = _lengths_kernel(x_new, cells, orientation)[1]
+    n = cells.shape[0]
+    rho_new = np.empty(n)
+    q = np.zeros(n)
+    for k in range(n):
+        vk = vol[k] if not vol[k] < 1e-300 else 1e-300  # NaN passes, as with np.maximum
+        rho_new[k] = cell_mass[k] / vk if active[k] else rho[k]
+        if trD[k] < 0.0:
+            cb = bulk_sound_speed_point(rho[k], p[k], rho0[k], c0[k], s[k], gamma0[k])
+            q[k] = rho_new[k] * lq[k] * (Cq * Cq * lq[k] * trD[k] * trD[k] - Cl * cb * trD[k])
+    return rho_new, q
+
+
 def _f64(a) -> Array:
     return np.ascontiguousarray(a, dtype=np.float64)
 
@@ -266,6 +297,25 @@ class FESolid:
         D = sym L, W = skew L. In axisymmetric mode D_θθ = v_r(centroid)/r_centroid.
         """
         return _velocity_gradient_kernel(_f64(x), _f64(v), self.cells, self.axisymmetric)
+
+    def kinematics(self, x_old: Array, x_new: Array, v: Array
+                   ) -> tuple[Array, Array, Array, Array]:
+        """One compiled pass: D and W at the mid-step geometry ½(x_old + x_new) (as
+        :meth:`velocity_gradient`), tr D, and the cell areas at x_new (as :meth:`area`)."""
+        return _kinematics_kernel(_f64(x_old), _f64(x_new), _f64(v), self.cells,
+                                  self.orientation, self.axisymmetric)
+
+    def density_and_viscosity(self, x_new: Array, trD: Array, Cq: float, Cl: float
+                              ) -> tuple[Array, Array]:
+        """One compiled pass: ρⁿ⁺¹ = m / V(x_new) of the active cells (the others keep ρ),
+        and the bulk viscosity q (``constitutive.artificial_viscosity`` with l = √A at
+        x_new and the bulk sound speed of the current state)."""
+        st, par = self.state, self.par
+        return _density_viscosity_kernel(
+            _f64(x_new), self.cells, self.orientation, self.axisymmetric,
+            np.ascontiguousarray(self.active), self.cell_mass, _f64(st.rho), _f64(st.p),
+            _f64(par.rho0), _f64(par.c0), _f64(par.s), _f64(par.gamma0), _f64(trD),
+            float(Cq), float(Cl))
 
     def stable_time_step(self, trD: Array, Cq: float, Cl: float) -> float:
         """Local CFL limit (s, before the Courant number) over the active cells (§2.3, §3.1).

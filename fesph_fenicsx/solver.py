@@ -507,17 +507,10 @@ class Simulation:
         fe, s = self.fe, self.settings
         x_new, v = fe.x, fe.v
         with self.timers("strain_rate"):
-            x_mid = 0.5 * (self._x_old + x_new)
-            D, W = fe.velocity_gradient(x_mid, v)
-            area = fe.area(x_new)
-            self._trD = D[:, 0, 0] + D[:, 1, 1] + D[:, 2, 2]
-        self._check_cells(area)
+            D, W, self._trD, area = fe.kinematics(self._x_old, x_new, v)
+        self._check_cells(area)  # may erode cells: density and q see the active ones after
         with self.timers("constitutive"):
-            rho_new = np.where(fe.active, fe.cell_mass / np.maximum(fe.cell_volume(x_new),
-                                                                     1e-300), fe.state.rho)
-            _, lq = fe.characteristic_lengths(x_new)
-            cb = constitutive.bulk_sound_speed(fe.state.rho, fe.state.p, fe.par)
-            q = constitutive.artificial_viscosity(rho_new, lq, self._trD, cb, s.Cq, s.Cl)
+            rho_new, q = fe.density_and_viscosity(x_new, self._trD, s.Cq, s.Cl)
             try:
                 constitutive.update(fe.state, rho_new, D, W, dt, fe.par, q,
                                     failed=fe.failed if s.erode else None)

@@ -242,3 +242,32 @@ def test_rigid_motion_does_no_work(fe, mode):
     D, _ = fe.velocity_gradient(fe.x, v)
     l_alt, _ = fe.characteristic_lengths()
     assert gmax(comm, D) <= 32 * EPS * np.abs(v).max() / l_alt.min()
+
+
+def test_fused_kinematics_and_density_match_their_parts(fe):
+    """FESolid.kinematics and density_and_viscosity (one compiled pass each) give bit for
+    bit what the separate kernels and the NumPy viscosity composition give, on a moved
+    and compressed mesh with some cells deactivated."""
+    from fesph_fenicsx import constitutive
+
+    rng = np.random.default_rng(31 + fe.comm.rank)
+    x_old = fe.x.copy()
+    x_new = fe.x * (1.0 - 0.05 * rng.uniform(size=fe.x.shape)) + 1e-6
+    v = rng.standard_normal(fe.x.shape) * 100.0
+    fe.state.rho[:] = fe.par.rho0 * rng.uniform(0.98, 1.1, fe.n_cells)
+    fe.state.p[:] = rng.uniform(-1e8, 1e9, fe.n_cells)
+    fe.active[::4] = False
+    D, W, trD, area = fe.kinematics(x_old, x_new, v)
+    D_ref, W_ref = fe.velocity_gradient(0.5 * (x_old + x_new), v)
+    assert np.array_equal(D, D_ref) and np.array_equal(W, W_ref)
+    assert np.array_equal(trD, D_ref[:, 0, 0] + D_ref[:, 1, 1] + D_ref[:, 2, 2])
+    assert np.array_equal(area, fe.area(x_new))
+    assert (trD < 0).any() and (trD > 0).any()
+    rho_new, q = fe.density_and_viscosity(x_new, trD, 1.5, 0.06)
+    rho_ref = np.where(fe.active, fe.cell_mass / np.maximum(fe.cell_volume(x_new), 1e-300),
+                       fe.state.rho)
+    _, lq = fe.characteristic_lengths(x_new)
+    cb = constitutive.bulk_sound_speed(fe.state.rho, fe.state.p, fe.par)
+    q_ref = constitutive.artificial_viscosity_numpy(rho_ref, lq, trD, cb, 1.5, 0.06)
+    assert np.array_equal(rho_new, rho_ref)
+    np.testing.assert_allclose(q, q_ref, rtol=1e-15, atol=0.0)
