@@ -143,6 +143,11 @@ def allgather_particle_data(comm, data: dict) -> dict:
     ordered by ``source`` (the input-mesh cell) if given: the particles' order, and with it
     the order in which the slide lines correct them one after the other, does not depend on
     the partition."""
+    if comm.size == 1:
+        order = np.argsort(data["source"], kind="stable") if "source" in data else None
+        if order is None or np.all(order[1:] > order[:-1]):
+            return data
+        return {key: val[order] if np.ndim(val) else val for key, val in data.items()}
     parts = comm.allgather(data)
     out = {}
     for key in data:

@@ -777,6 +777,46 @@ def any_point_within(q, pts, dist):  # pragma: no cover
     return out
 
 
+@numba.njit(cache=True)
+def sliding_surface_candidates(cand, cells, x, flagged, wall_p, wall_n, wall_tol, px,
+                               dist):  # pragma: no cover
+    """Which of the cells ``cand`` have an edge (two nodes) on a sliding surface (paper
+    §3.1): a node is on it when ``flagged`` (shared with a converted cell, or in contact
+    with another body), within ``wall_tol`` of a wall, or closer than ``dist`` to a
+    particle ``px``. Each node is classified once (a sorted sweep over the particles);
+    the compiled form of ``conversion.sliding_surface_cells`` over ``Simulation.
+    _surface_nodes`` for the candidate cells."""
+    state = np.zeros(x.shape[0], dtype=np.int8)  # 0 unknown, 1 on the surface, 2 not
+    order = np.argsort(px[:, 0])
+    xs = px[order, 0]
+    d2 = dist * dist
+    out = np.zeros(cand.shape[0], dtype=np.bool_)
+    for k in range(cand.shape[0]):
+        count = 0
+        for a in range(3):
+            nd = cells[cand[k], a]
+            if state[nd] == 0:
+                on = flagged[nd]
+                for w in range(wall_p.shape[0]):
+                    if ((x[nd, 0] - wall_p[w, 0]) * wall_n[w, 0]
+                            + (x[nd, 1] - wall_p[w, 1]) * wall_n[w, 1] <= wall_tol):
+                        on = True
+                if not on:
+                    lo = np.searchsorted(xs, x[nd, 0] - dist)
+                    hi = np.searchsorted(xs, x[nd, 0] + dist, side="right")
+                    for j in range(lo, hi):
+                        p = order[j]
+                        dx, dy = px[p, 0] - x[nd, 0], px[p, 1] - x[nd, 1]
+                        if dx * dx + dy * dy < d2:
+                            on = True
+                            break
+                state[nd] = 1 if on else 2
+            if state[nd] == 1:
+                count += 1
+        out[k] = count >= 2
+    return out
+
+
 def boundary_segments(cells: npt.ArrayLike, active: npt.ArrayLike | None = None,
                       x: npt.ArrayLike | None = None) -> IntArray:
     """Oriented boundary edges of the active region of a triangle mesh.

@@ -22,7 +22,6 @@ from .conversion import (
     allgather_particle_data,
     cell_particle_data,
     lattice_particle_data,
-    sliding_surface_cells,
 )
 from .fe import FESolid
 from .interface import (
@@ -47,6 +46,7 @@ from .interface import (
     segment_geometry,
     shifted_segments,
     slide_line_apply,
+    sliding_surface_candidates,
     wall_velocity_constraint,
 )
 from .materials import PointParameters
@@ -300,6 +300,11 @@ class Simulation:
         return 0.5 * self.particles.h0 / self.settings.h_factor
 
     # -- reductions (collective) --------------------------------------------------------
+    def _any_rank(self, flag) -> bool:
+        """Collective. Whether ``flag`` holds on some rank."""
+        flag = bool(flag)
+        return flag if self.comm.size == 1 else bool(self.comm.allreduce(int(flag)))
+
     def _sum(self, value):
         return self.comm.allreduce(value, op=MPI.SUM)
 
@@ -589,6 +594,17 @@ class Simulation:
         surf[idx] = on
         return surf
 
+    def _on_sliding_surface(self, cells: np.ndarray) -> np.ndarray:
+        """Whether each of the active cells ``cells`` has an edge on a sliding surface: the
+        compiled form of ``sliding_surface_cells(fe, self._surface_nodes(...))``."""
+        fe, P = self.fe, self.particles
+        flagged = self._converted_nodes
+        if self._contact_gids.size:  # touching another body
+            flagged = flagged | np.isin(fe.global_node, self._contact_gids)
+        dist = float(2.0 * self.particle_radius().max()) if P.n else 0.0
+        return sliding_surface_candidates(cells, fe.cells, fe.x, flagged, self._wall_points,
+                                          self._wall_normals, self._wall_tol, P.x, dist)
+
     def _surface_segments(self):
         """Collective. The FE surface for the slide lines, kept until the surface changes:
         the sorted global ids of its nodes, this rank's owned ones among them, and the
@@ -640,12 +656,12 @@ class Simulation:
         fe, s = self.fe, self.settings
         with self.timers("conversion"):
             cand = fe.active & (fe.state.eps_p >= fe.par.conversion_strain)
-            if self.comm.allreduce(int(cand.any())) == 0:
+            if not self._any_rank(cand.any()):
                 return
-            if not s.convert_anywhere:
-                cand &= sliding_surface_cells(fe, self._surface_nodes(fe.cells[cand]))
             cells = np.flatnonzero(cand)
-            if self.comm.allreduce(cells.size) == 0:
+            if not s.convert_anywhere:
+                cells = cells[self._on_sliding_surface(cells)]
+            if not self._any_rank(cells.size > 0):
                 return
             data = cell_particle_data(fe, cells, s.h_factor)  # books the averaging loss
             fe.deactivate(cells)

@@ -372,3 +372,28 @@ def test_node_exchange_equals_gather_and_scatter_nodes():
     scatter_nodes(fe, b, x_new, v_new)
     assert np.array_equal(fe.x, x1) and np.array_equal(fe.v, v1)
     assert comm.allreduce(int((x1 != x0).any(axis=1).sum())) >= gids.size
+
+
+def test_sliding_surface_candidates_match_the_node_classification():
+    """The compiled sliding-surface test of the conversion candidates equals
+    sliding_surface_cells over Simulation._surface_nodes (the readable two-step form), step
+    by step through the conversions of a coupled Taylor run, for every cell past ε_conv and
+    for all active cells."""
+    from fesph_fenicsx.conversion import sliding_surface_cells
+
+    sim = Simulation(taylor_scene(MPI.COMM_WORLD, 1),
+                     Settings(method="coupled", end_time=12e-6, rest_fraction=None))
+    fe, checked, hits = sim.fe, 0, 0
+    for _ in range(220):
+        sim.step()
+        if sim.n % 10:
+            continue
+        for sel in (fe.active & (fe.state.eps_p >= fe.par.conversion_strain), fe.active):
+            cells = np.flatnonzero(sel)
+            ref = sliding_surface_cells(fe, sim._surface_nodes(fe.cells[cells]))[cells]
+            got = sim._on_sliding_surface(cells)
+            np.testing.assert_array_equal(got, ref)
+            checked += cells.size
+            hits += int(got.sum())
+    assert sim.comm.allreduce(hits) > 0 and sim.particles.n > 0
+    assert sim.comm.allreduce(checked) > hits
