@@ -519,13 +519,6 @@ class NeighbourSearch:
             self.mirror_real = np.zeros(0, dtype=np.int64)
             self.mirror_ghost = np.zeros(0, dtype=np.int64)
         xe = self.extended(x_real, x_ghost)
-        if xe.shape[0] > 1 and self.radius > 0.0:
-            # An unbalanced, uncompacted tree builds and queries ~1.7x faster here (3 600
-            # points, 1.4e5 pairs: 8.3 -> 4.9 ms); the pairs are the same, sorted below.
-            tree = cKDTree(xe, balanced_tree=False, compact_nodes=False)
-            pairs = tree.query_pairs(self.radius, output_type="ndarray").astype(np.int64)
-        else:
-            pairs = np.zeros((0, 2), dtype=np.int64)
         # Kept: the pairs with a real side (i < n) within (ρᵢ + ρⱼ)/2 of each other, with
         # each point's reach ρ = κ h + skin κ h_max (the one radius R is set by the largest
         # h, which inflates the list where h varies: 4.7 candidates per active pair in the
@@ -536,7 +529,7 @@ class NeighbourSearch:
         self._reach_real = self.support * h_real + margin
         self._reach_ghost = self.support * h_ghost + margin
         reach = self.extended(self._reach_real, self._reach_ghost, "scalar")
-        self.pairs_i, self.pairs_j = _sorted_real_pairs(pairs.reshape(-1, 2), n, xe, reach)
+        self.pairs_i, self.pairs_j = _candidate_pairs(xe, reach, n, self.radius)
         self._x_real0 = x_real.copy()
         self._x_ghost0 = x_ghost.copy()
         self._key = key
@@ -596,6 +589,28 @@ def _sorted_real_pairs_numpy(pairs: IntArray, n: int, x: Array, reach: Array
     ij = pairs[:, 0] * ne + pairs[:, 1]
     ij.sort()
     return np.divmod(ij, ne)
+
+
+def _candidate_pairs(xe: Array, reach: Array, n: int, radius: float
+                     ) -> tuple[IntArray, IntArray]:
+    """The neighbour list's pairs: (i, j), i < j, i < n, |xᵢ − xⱼ| < (reachᵢ + reachⱼ)/2,
+    sorted by (i, j). Compiled: a cell grid of side ``radius`` (≥ every mean reach),
+    ~4x faster than the k-d tree below and without the pairs of two ghosts or mirrors;
+    NumPy backend: a k-d tree's pairs within ``radius``, filtered and sorted."""
+    xe = np.ascontiguousarray(xe, dtype=np.float64)
+    if HAVE_NUMBA and radius > 0.0 and xe.shape[0]:
+        nx, ny = _grid_shape(xe, float(radius))[:2]
+        if nx * ny <= 8 * xe.shape[0] + 64:  # not a sparse cloud (a far-flung particle)
+            return _grid_real_pairs_loop(xe, np.ascontiguousarray(reach, dtype=np.float64),
+                                         int(n), float(radius))
+    if xe.shape[0] > 1 and radius > 0.0:
+        # An unbalanced, uncompacted tree builds and queries ~1.7x faster here (3 600
+        # points, 1.4e5 pairs: 8.3 -> 4.9 ms); the pairs are the same, sorted after.
+        tree = cKDTree(xe, balanced_tree=False, compact_nodes=False)
+        pairs = tree.query_pairs(radius, output_type="ndarray").astype(np.int64)
+    else:
+        pairs = np.zeros((0, 2), dtype=np.int64)
+    return _sorted_real_pairs(pairs.reshape(-1, 2), n, xe, reach)
 
 
 def _sorted_real_pairs(pairs: IntArray, n: int, x: Array, reach: Array
@@ -955,6 +970,81 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
             hmax = max(hmax, h[i])
             slack = min(slack, reach[i] - support * h[i])
         return d2, hmax, slack
+
+    @_nb.njit(cache=True)
+    def _grid_shape(x, R):  # pragma: no cover
+        """Columns and rows of a grid of square cells of side R over the points."""
+        x0, y0, x1, y1 = x[0, 0], x[0, 1], x[0, 0], x[0, 1]
+        for k in range(x.shape[0]):
+            x0, y0 = min(x0, x[k, 0]), min(y0, x[k, 1])
+            x1, y1 = max(x1, x[k, 0]), max(y1, x[k, 1])
+        side = R * (1.0 + 1e-12)  # a pair closer than R is never two cells apart
+        return int((x1 - x0) / side) + 1, int((y1 - y0) / side) + 1, x0, y0, side
+
+    @_nb.njit(cache=True)
+    def _grid_real_pairs_loop(x, reach, n, R):  # pragma: no cover
+        """Pairs (i, j), i < j, i < n, |xᵢ − xⱼ| < (reachᵢ + reachⱼ)/2 ≤ R, sorted by
+        (i, j): the points binned (a counting sort) in square cells of side R, each real
+        point paired with the later points of its 3 × 3 cells (insertion-sorted)."""
+        N = x.shape[0]
+        if N == 0 or n == 0:
+            return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+        nx, ny, x0, y0, side = _grid_shape(x, R)
+        nyp = ny + 2  # a frame of empty cells: no bounds checks for the neighbours
+        cell = np.empty(N, dtype=np.int64)
+        start = np.zeros((nx + 2) * nyp + 1, dtype=np.int64)
+        for k in range(N):
+            c = (int((x[k, 0] - x0) / side) + 1) * nyp + int((x[k, 1] - y0) / side) + 1
+            cell[k] = c
+            start[c + 1] += 1
+        for c in range(start.shape[0] - 1):
+            start[c + 1] += start[c]
+        fill = start.copy()
+        members = np.empty(N, dtype=np.int64)
+        for k in range(N):  # in index order: each cell's members are sorted
+            members[fill[cell[k]]] = k
+            fill[cell[k]] += 1
+        count = np.zeros(n, dtype=np.int64)
+        buf = np.empty(256, dtype=np.int64)
+        out_j = np.empty(16 * n + 16, dtype=np.int64)
+        total = 0
+        for i in range(n):
+            m = 0
+            xi, yi, ri = x[i, 0], x[i, 1], reach[i]
+            for dc in range(9):
+                c = cell[i] + (dc // 3 - 1) * nyp + (dc % 3 - 1)
+                for q in range(start[c], start[c + 1]):
+                    j = members[q]
+                    if j <= i:
+                        continue
+                    d0, d1 = xi - x[j, 0], yi - x[j, 1]
+                    lim = 0.5 * (ri + reach[j])
+                    if d0 * d0 + d1 * d1 < lim * lim:
+                        if m == buf.shape[0]:
+                            nb = np.empty(2 * m, dtype=np.int64)
+                            nb[:m] = buf[:m]
+                            buf = nb
+                        # insertion into the sorted buffer
+                        p = m
+                        while p > 0 and buf[p - 1] > j:
+                            buf[p] = buf[p - 1]
+                            p -= 1
+                        buf[p] = j
+                        m += 1
+            if total + m > out_j.shape[0]:
+                grown = np.empty(2 * (total + m), dtype=np.int64)
+                grown[:total] = out_j[:total]
+                out_j = grown
+            out_j[total:total + m] = buf[:m]
+            total += m
+            count[i] = m
+        pi = np.empty(total, dtype=np.int64)
+        k = 0
+        for i in range(n):
+            for _ in range(count[i]):
+                pi[k] = i
+                k += 1
+        return pi, out_j[:total].copy()
 
     @_nb.njit(cache=True)
     def _active_pairs_loop(pi, pj, xe, he, support):  # pragma: no cover

@@ -128,6 +128,36 @@ def test_sorted_real_pairs_compiled_equals_numpy(n_points, n_real, n_draws):
     assert i.size == int(near.sum()) and (n_points < 100 or 0 < i.size < real.shape[0])
 
 
+@pytest.mark.parametrize("layout", ["uniform", "lattice", "clustered", "far_flung", "one_point"])
+def test_grid_candidate_pairs_equal_the_tree_pairs(layout):
+    """The compiled cell-grid candidate list equals the k-d tree list filtered and sorted
+    (the NumPy path) pair for pair: random and lattice points (pairs at exactly the cell
+    side apart), clusters, a cloud with one far point (the grid is skipped) and a single
+    point; reals first, then other points."""
+    rng = np.random.default_rng(21)
+    R = 0.33
+    if layout == "uniform":
+        x = rng.uniform(0.0, 5.0, (900, 2))
+    elif layout == "lattice":
+        g = np.arange(20) * (R / 3.0)
+        x = np.stack(np.meshgrid(g, g), axis=-1).reshape(-1, 2)
+    elif layout == "clustered":
+        x = np.concatenate([rng.normal(c, 0.2, (150, 2)) for c in ((0, 0), (3, 1), (1, 4))])
+    elif layout == "far_flung":
+        x = np.concatenate([rng.uniform(0.0, 2.0, (300, 2)), [[500.0, -300.0]]])
+    else:
+        x = np.array([[1.0, 2.0]])
+    N = x.shape[0]
+    n = max(1, (2 * N) // 3)
+    reach = rng.uniform(0.5 * R, R, N)
+    got = sph._candidate_pairs(x, reach, n, R)
+    tree = sph.cKDTree(x).query_pairs(R, output_type="ndarray").astype(np.int64)
+    ref = sph._sorted_real_pairs_numpy(tree.reshape(-1, 2), n, x, reach)
+    for a, b in zip(got, ref):
+        np.testing.assert_array_equal(a, b)
+    assert layout == "one_point" or got[0].size > N
+
+
 @pytest.mark.parametrize("with_ghosts", [False, True])
 def test_neighbours_match_brute_force_and_verlet_reuse(mode, with_ghosts):
     rng = np.random.default_rng(2)
