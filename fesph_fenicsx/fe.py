@@ -159,6 +159,28 @@ def _density_viscosity_kernel(x_new, cells, orientation, axisymmetric, active, c
     return rho_new, q
 
 
+@numba.njit(cache=True, error_model="numpy")
+def _stress_columns_kernel(sdev, p, q, active, sdof, out):
+    """out[sdof[k]] = (σ_rr, σ_zz, σ_θθ, σ_rz) of cell k incl. q, zero for inactive cells
+    (as :meth:`FESolid.stress_for_forces`)."""
+    for k in range(sdev.shape[0]):
+        a = 1.0 if active[k] else 0.0
+        ptot = (p[k] + q[k]) * a
+        r = sdof[k]
+        out[r, 0] = sdev[k, 0, 0] * a - ptot
+        out[r, 1] = sdev[k, 1, 1] * a - ptot
+        out[r, 2] = sdev[k, 2, 2] * a - ptot
+        out[r, 3] = sdev[k, 0, 1] * a
+
+
+@numba.njit(cache=True)
+def _set_geometry_kernel(gx, geo_of_node, x):
+    """gx[geo_of_node[k], :2] = x[k] (the mesh geometry array, written in place)."""
+    for k in range(x.shape[0]):
+        gx[geo_of_node[k], 0] = x[k, 0]
+        gx[geo_of_node[k], 1] = x[k, 1]
+
+
 def _f64(a) -> Array:
     return np.ascontiguousarray(a, dtype=np.float64)
 
@@ -332,7 +354,7 @@ class FESolid:
 
     def set_geometry(self) -> None:
         """Write the node positions into the DOLFINx mesh geometry (in place)."""
-        self.msh.geometry.x[self.geo_of_node, :2] = self.x
+        _set_geometry_kernel(self.msh.geometry.x, self.geo_of_node, _f64(self.x))
 
     # -- mass, constraints, forces -------------------------------------------------------
     def nodal_sum(self, per_cell_node: Array) -> Array:
@@ -402,7 +424,8 @@ class FESolid:
 
         The mesh geometry must be current (:meth:`set_geometry`).
         """
-        self._sig_view[self.sdof] = self.stress_for_forces()
+        st = self.state
+        _stress_columns_kernel(st.sdev, st.p, st.q, self.active, self.sdof, self._sig_view)
         arr = self._fint.x.array
         arr[:] = 0.0
         _dolfinx.assemble_vector_into(arr, self._L)

@@ -271,3 +271,18 @@ def test_fused_kinematics_and_density_match_their_parts(fe):
     q_ref = constitutive.artificial_viscosity_numpy(rho_ref, lq, trD, cb, 1.5, 0.06)
     assert np.array_equal(rho_new, rho_ref)
     np.testing.assert_allclose(q, q_ref, rtol=1e-15, atol=0.0)
+
+
+def test_stress_columns_kernel_matches_stress_for_forces(fe):
+    """The compiled fill of the stress function equals stress_for_forces, dof by dof."""
+    from fesph_fenicsx.fe import _stress_columns_kernel
+
+    rng = np.random.default_rng(32 + fe.comm.rank)
+    s = rng.standard_normal((fe.n_cells, 3, 3)) * 1e8
+    fe.state.sdev[:] = 0.5 * (s + s.transpose(0, 2, 1))
+    fe.state.p[:] = rng.standard_normal(fe.n_cells) * 1e9
+    fe.state.q[:] = np.abs(rng.standard_normal(fe.n_cells)) * 1e7
+    fe.active[1::3] = False
+    out = np.full((fe.sdof.max() + 1, 4), np.nan)
+    _stress_columns_kernel(fe.state.sdev, fe.state.p, fe.state.q, fe.active, fe.sdof, out)
+    assert np.array_equal(out[fe.sdof], fe.stress_for_forces())
