@@ -3,7 +3,7 @@
 Writes ``benchmarks/results_taylor.md`` (and ``.json``): wall time, steps, cost per
 cell-step (or particle-step), per-stage seconds; medians of ``--repeat`` runs in one process.
 
-    python3 benchmarks/bench_taylor.py        # fe 1, 2, 4; sph 1, 2, 4; coupled 1, 2
+    python3 benchmarks/bench_taylor.py        # fe, sph, coupled at res 1, 2, 4
                                               # (res 1 and 2 to rest, 4 to 10 us)
     python3 benchmarks/bench_taylor.py --plan fe:1 coupled:1 --repeat 5
     (method sph uses the paper's lattice, 10 x 63 particles per resolution step)
@@ -67,7 +67,7 @@ def one_run(comm, method: str, resolution: int, end_time: float | None) -> dict:
 
 def main() -> None:
     p = argparse.ArgumentParser()
-    p.add_argument("--plan", nargs="+", default=["fe:1,2,4", "sph:1,2,4", "coupled:1,2"],
+    p.add_argument("--plan", nargs="+", default=["fe:1,2,4", "sph:1,2,4", "coupled:1,2,4"],
                    help="method:resolutions, e.g. fe:1,2,4")
     p.add_argument("--repeat", type=int, default=3)
     p.add_argument("--full-to", type=int, default=2,
@@ -77,34 +77,47 @@ def main() -> None:
     args = p.parse_args()
     comm = MPI.COMM_WORLD
     rows = []
-    plan = [(m, [int(r) for r in rs.split(",")]) for m, rs in (x.split(":") for x in args.plan)]
-    for method, resolutions in plan:
-        for res in resolutions:
+    plan = [(m, int(r)) for m, rs in (x.split(":") for x in args.plan) for r in rs.split(",")]
+    for method in dict.fromkeys(m for m, _ in plan):  # compile the kernels outside the timing
+        one_run(comm, method, 1, 15e-6)  # past the first conversions
+    # Round robin: every item once per round, so a drift of the machine's speed (this VM's
+    # is up to 30 % within minutes) hits the methods alike and the per-round ratios hold.
+    runs = {item: [] for item in plan}
+    for rnd in range(args.repeat):
+        for method, res in plan:
             end = None if res <= args.full_to else args.short_time
-            runs = [one_run(comm, method, res, end) for _ in range(args.repeat)]
-            med = {k: statistics.median(r[k] for r in runs)
-                   for k in ("wall_s", "setup_s", "us_per_point_step")}
-            stages = {s: statistics.median(r["stages"].get(s, 0.0) for r in runs)
-                      for s in runs[0]["stages"]}
-            rows.append({"method": method, "resolution": res, "runs": len(runs),
-                         "to_rest": end is None, **runs[0], **med, "stages": stages})
+            runs[(method, res)].append(one_run(comm, method, res, end))
             if comm.rank == 0:
-                print(f"{method} res {res}: {med['wall_s']:.2f} s, "
-                      f"{med['us_per_point_step']:.3f} us/point-step", flush=True)
+                print(f"round {rnd + 1}: {method} res {res}: "
+                      f"{runs[(method, res)][-1]['wall_s']:.2f} s", flush=True)
+    for (method, res), rr in runs.items():
+        med = {k: statistics.median(r[k] for r in rr)
+               for k in ("wall_s", "setup_s", "us_per_point_step")}
+        stages = {s: statistics.median(r["stages"].get(s, 0.0) for r in rr)
+                  for s in rr[0]["stages"]}
+        rows.append({"method": method, "resolution": res, "runs": len(rr),
+                     "to_rest": res <= args.full_to, **rr[0], **med, "stages": stages,
+                     "wall_s_runs": [r["wall_s"] for r in rr]})
+    ratios = {res: [c["wall_s"] / p["wall_s"] for c, p in zip(runs[("coupled", res)],
+                                                              runs[("sph", res)])]
+              for _, res in plan if ("coupled", res) in runs and ("sph", res) in runs}
     if comm.rank != 0:
         return
     meta = {"machine": platform.node(), "processor": platform.processor(),
             "python": platform.python_version(), "ranks": comm.size,
             "date": time.strftime("%Y-%m-%d %H:%M"),
             "load_average_at_end": [round(x, 2) for x in os.getloadavg()]}
-    args.out.with_suffix(".json").write_text(json.dumps({"meta": meta, "rows": rows},
-                                                        indent=2))
+    args.out.with_suffix(".json").write_text(json.dumps(
+        {"meta": meta, "rows": rows, "coupled_over_sph": {str(k): v for k, v in ratios.items()}},
+        indent=2))
     stage_names = sorted({s for r in rows for s in r["stages"]})
     lines = [f"# Taylor impact benchmark ({meta['date']}, {comm.size} rank(s), "
              f"{meta['processor'] or 'cpu'}, Python {meta['python']}, load average at end "
              f"{meta['load_average_at_end']})", "",
-             "Medians of the runs in one process. `to rest` runs stop at KE < 1 % of the "
-             "initial value; the others run to a fixed short time to measure the cost.", "",
+             f"Medians of {args.repeat} rounds in one process (each round runs every row once, "
+             "after a warm-up that compiles the kernels). `to rest` runs stop at KE < 1 % of "
+             "the initial value; the others run to a fixed short time to measure the cost.",
+             "",
              "| method | res | points | to rest | steps | wall s | setup s | µs/point-step "
              "| L mm | D mm | W mm | energy err |", "|" + "---|" * 12]
     for r in rows:
@@ -112,6 +125,14 @@ def main() -> None:
                      f"{'yes' if r['to_rest'] else 'no'} | {r['steps']} | {r['wall_s']:.2f} | "
                      f"{r['setup_s']:.2f} | {r['us_per_point_step']:.3f} | {r['L_mm']:.2f} | "
                      f"{r['D_mm']:.2f} | {r['W_mm']:.2f} | {r['energy_error']:.1e} |")
+    if ratios:
+        lines += ["", "Coupled over pure-SPH wall time, per round (the two runs of a round are "
+                  "minutes apart at most) and the median:", "",
+                  "| res | to rest | rounds | median |", "|---|---|---|---|"]
+        for res, rr in ratios.items():
+            lines.append(f"| {res} | {'yes' if res <= args.full_to else 'no'} | "
+                         + ", ".join(f"{x:.2f}" for x in rr)
+                         + f" | {statistics.median(rr):.2f} |")
     lines += ["", "Time step: mean Δt, the steps set by the FE cells (the rest by the "
               "particles), and the mean of each stable step over the run (with the Courant "
               "number; ns).", "",
