@@ -80,11 +80,13 @@ def main() -> None:
     plan = [(m, int(r)) for m, rs in (x.split(":") for x in args.plan) for r in rs.split(",")]
     for method in dict.fromkeys(m for m, _ in plan):  # compile the kernels outside the timing
         one_run(comm, method, 1, 15e-6)  # past the first conversions
-    # Round robin: every item once per round, so a drift of the machine's speed (this VM's
-    # is up to 30 % within minutes) hits the methods alike and the per-round ratios hold.
+    # Round robin: every item once per round, grouped by resolution so the methods of one
+    # resolution run back to back: a drift of the machine's speed (this VM's is up to 30 %
+    # within minutes) then hits them alike and the per-round ratios hold.
     runs = {item: [] for item in plan}
+    order = sorted(plan, key=lambda item: (item[1], plan.index(item)))
     for rnd in range(args.repeat):
-        for method, res in plan:
+        for method, res in order:
             end = None if res <= args.full_to else args.short_time
             runs[(method, res)].append(one_run(comm, method, res, end))
             if comm.rank == 0:
