@@ -431,10 +431,9 @@ class NeighbourSearch:
     """Verlet-skin candidate pairs over the extended point set (real + mirrors + ghosts).
 
     Extended indexing: [0, n) real particles, then mirrors of real particles, then ghosts,
-    then mirrors of ghosts. At a build, cKDTree.query_pairs(R) with R = κ·max(h)·(1 + skin)
-    gives the candidate pairs i < j; pairs with no real side are dropped (real points come
-    first, so i < n). Mirrors (axisymmetric) are made for every real or ghost point with
-    r < R at build time.
+    then mirrors of ghosts. At a build, with R = κ·max(h)·(1 + skin), the candidates are
+    the pairs i < j within R with a real side (real points come first, so i < n). Mirrors
+    (axisymmetric) are made for every real or ghost point with r < R at build time.
 
     Of those it keeps the pairs within (ρᵢ + ρⱼ)/2, each point's reach ρ = κ h + skin·κ·max h
     (R alone, set by the largest h, would keep several times the pairs needed where h
@@ -442,11 +441,15 @@ class NeighbourSearch:
     over the points, d_max the largest displacement of a real or ghost point since the
     build: then every pair with |xᵢⱼ| < κ h_ij now was kept at the build, and every point
     that now needs a mirror (r < κ max h) had one.
-    It is rebuilt when that fails or when n, the ghosts (ids or count) or the mode change.
+    It is rebuilt when that fails or when the mode changes, or the particles other than by
+    an append; particles appended and ghosts that change (a conversion in the coupled
+    method) are followed without a rebuild (:meth:`_extend`, then 3·d_max in the tests
+    above until the next build). The candidates come from a cell grid of side R (compiled)
+    or a k-d tree (NumPy backend, sparse clouds).
 
     Attributes:
-        n_builds: number of tree builds. n_calls: number of :meth:`update` calls.
-        t_build: time spent in builds, s.
+        n_builds: number of builds. n_extends: number of extensions. n_calls: number of
+        :meth:`update` calls. t_build: time spent in builds and extensions, s.
     """
 
     def __init__(self, support: float = 2.0, skin: float = 0.1):
@@ -469,6 +472,11 @@ class NeighbourSearch:
         self._x_ghost0 = np.zeros((0, 2))
         self._reach_real = np.zeros(0)
         self._reach_ghost = np.zeros(0)
+        self._margin = 0.0  # skin κ h_max of the build, m
+        self._grown = False  # extended since the build: reuse test with 3 d_max
+        self._real_ids: IntArray | None = None
+        self._ghost_ids: IntArray | None = None
+        self.n_extends = 0
 
     @property
     def n_candidates(self) -> int:
@@ -481,7 +489,8 @@ class NeighbourSearch:
         if HAVE_NUMBA:
             return bool(_needs_build_loop(x_real, self._x_real0, h_real, self._reach_real,
                                           x_ghost, self._x_ghost0, h_ghost, self._reach_ghost,
-                                          float(self.support), float(self.radius)))
+                                          float(self.support), float(self.radius),
+                                          3.0 if self._grown else 2.0))
         d2 = 0.0
         if x_real.shape[0]:
             d = x_real - self._x_real0
@@ -493,23 +502,35 @@ class NeighbourSearch:
         # Each point's own slack (see update): a pair that is now within κ h_ij was kept.
         slack = min(float((self._reach_real - self.support * h_real).min(initial=np.inf)),
                     float((self._reach_ghost - self.support * h_ghost).min(initial=np.inf)))
-        dmax2 = 2.0 * np.sqrt(d2)
+        dmax2 = (3.0 if self._grown else 2.0) * np.sqrt(d2)
         return dmax2 + self.support * hmax > self.radius or dmax2 > slack
 
     def update(self, x_real: Array, h_real: Array, mode: GeometryMode,
                x_ghost: Array | None = None, h_ghost: Array | None = None,
-               ghost_ids: IntArray | None = None) -> bool:
-        """Rebuild the candidate list if needed; return True if it was rebuilt."""
+               ghost_ids: IntArray | None = None, real_ids: IntArray | None = None) -> bool:
+        """Bring the candidate list up to date; return True if it changed (rebuilt, or
+        extended to appended particles and changed ghosts, see :meth:`_extend`; that needs
+        ``real_ids``, the particles' identities, and ``ghost_ids``)."""
         _check_mode(mode)
         self.n_calls += 1
         x_ghost = np.zeros((0, 2)) if x_ghost is None else x_ghost
         h_ghost = np.zeros(0) if h_ghost is None else h_ghost
         n, ng = x_real.shape[0], x_ghost.shape[0]
-        gid = None if ghost_ids is None else np.asarray(ghost_ids).tobytes()
-        key = (mode, n, ng, gid)
+        gid = None if ghost_ids is None else np.asarray(ghost_ids, dtype=np.int64)
+        key = (mode, n, ng, None if gid is None else gid.tobytes())
         if not self._needs_build(key, x_real, h_real, x_ghost, h_ghost):
             return False
         t0 = time.perf_counter()
+        if (key != self._key and self._extend(mode, x_real, h_real, x_ghost, h_ghost, gid,
+                                              real_ids)):
+            self._key = key
+            self.n_extends += 1
+            self.t_build += time.perf_counter() - t0
+            if not self._needs_build(key, x_real, h_real, x_ghost, h_ghost):
+                self._real_ids = None if real_ids is None else np.array(real_ids)
+                self._ghost_ids = gid
+                return True
+            t0 = time.perf_counter()
         hmax = max(float(h_real.max(initial=0.0)), float(h_ghost.max(initial=0.0)))
         self.radius = self.support * hmax * (1.0 + self.skin)
         if mode == "axisymmetric":
@@ -526,6 +547,7 @@ class NeighbourSearch:
         # does not depend on the tree's. The list holds every pair within κ h_ij while
         # 2 d_max ≤ min over points of (ρ − κ h), checked in _needs_build.
         margin = self.skin * self.support * hmax
+        self._margin = margin
         self._reach_real = self.support * h_real + margin
         self._reach_ghost = self.support * h_ghost + margin
         reach = self.extended(self._reach_real, self._reach_ghost, "scalar")
@@ -533,8 +555,82 @@ class NeighbourSearch:
         self._x_real0 = x_real.copy()
         self._x_ghost0 = x_ghost.copy()
         self._key = key
+        self._grown = False
+        self._real_ids = None if real_ids is None else np.array(real_ids)
+        self._ghost_ids = gid
         self.n_builds += 1
         self.t_build += time.perf_counter() - t0
+        return True
+
+    def _extend(self, mode, x_real, h_real, x_ghost, h_ghost, ghost_ids, real_ids) -> bool:
+        """Follow a conversion without a rebuild: particles appended after the ones of the
+        list (same ids in front), ghosts that left (their pairs go) and ghosts that came.
+        Mirrors are kept and made for the new points with r < R; old pairs are re-indexed
+        in order, the pairs with a new point (its reach ρ = κ h + the build's margin) come
+        from the cell grid, and the two sorted lists are merged. New points' reference
+        positions are their present ones; an old point may have moved d_max since the build
+        before a new point was placed, so the reuse test takes 3 d_max from now until the
+        next build. Returns False (rebuild instead) when that does not apply."""
+        n0, ng0 = self._x_real0.shape[0], self._x_ghost0.shape[0]
+        n, ng = x_real.shape[0], x_ghost.shape[0]
+        if (not HAVE_NUMBA or self._key is None or self._key[0] != mode or real_ids is None
+                or self._real_ids is None or ghost_ids is None or self._ghost_ids is None
+                or n < n0 or n0 == 0 or not np.array_equal(real_ids[:n0], self._real_ids)):
+            return False
+        old_g, new_g = self._ghost_ids, ghost_ids
+        if (old_g.size > 1 and not (old_g[1:] > old_g[:-1]).all()) or (
+                new_g.size > 1 and not (new_g[1:] > new_g[:-1]).all()):
+            return False  # the maps below need ids in increasing order
+        margin = self._margin
+        new_h = np.concatenate([h_real[n0:], h_ghost])
+        if new_h.size and self.support * float(new_h.max()) + margin > self.radius:
+            return False  # a new point reaches past the list's radius: rebuild
+        # ghost maps: old position -> new position (-1: it left); the ghosts that came
+        gmap = np.full(old_g.size, -1, dtype=np.int64)
+        if old_g.size and ng:
+            pos = np.minimum(np.searchsorted(new_g, old_g), ng - 1)
+            gmap = np.where(new_g[pos] == old_g, pos, -1).astype(np.int64)
+        came = np.ones(ng, dtype=bool)
+        came[gmap[gmap >= 0]] = False
+        # mirrors: the old ones (of ghosts that stayed) and the new points near the axis
+        nmr0, mg0 = self.mirror_real.shape[0], self.mirror_ghost
+        mr, mg = self.mirror_real, np.zeros(0, dtype=np.int64)
+        if mode == "axisymmetric":
+            mr = np.concatenate([mr, n0 + np.flatnonzero(x_real[n0:, 0] < self.radius)])
+            kept = gmap[mg0]
+            mg = np.union1d(kept[kept >= 0],
+                            np.flatnonzero(came & (x_ghost[:, 0] < self.radius)))
+        mg = mg.astype(np.int64)
+        old_mirrors = (self.mirror_real, self.mirror_ghost)
+        self.mirror_real, self.mirror_ghost = mr, mg
+        xe = np.ascontiguousarray(self.extended(x_real, x_ghost), dtype=np.float64)
+        nx, ny = _grid_shape(xe, float(self.radius))[:2]
+        if nx * ny > 8 * xe.shape[0] + 64:  # a sparse cloud: the rebuild takes the tree
+            self.mirror_real, self.mirror_ghost = old_mirrors
+            return False
+        mg_pos = np.full(ng, -1, dtype=np.int64)
+        mg_pos[mg] = np.arange(mg.size)
+        ti, tj = _translate_pairs_loop(self.pairs_i, self.pairs_j, n0, nmr0, ng0,
+                                       np.ascontiguousarray(mg0, dtype=np.int64), n,
+                                       mr.shape[0], ng, gmap, mg_pos)
+        # reference positions and reaches: the old points keep theirs
+        stay = gmap >= 0
+        x0g = x_ghost.copy()
+        reach_g = self.support * h_ghost + margin
+        x0g[gmap[stay]] = self._x_ghost0[stay]
+        reach_g[gmap[stay]] = self._reach_ghost[stay]
+        self._x_real0 = np.concatenate([self._x_real0, x_real[n0:]])
+        self._reach_real = np.concatenate([self._reach_real,
+                                           self.support * h_real[n0:] + margin])
+        self._x_ghost0, self._reach_ghost = x0g, reach_g
+        new_real = np.zeros(n, dtype=bool)
+        new_real[n0:] = True
+        new_e = np.ascontiguousarray(self.extended(new_real, came, "scalar"))
+        reach = np.ascontiguousarray(self.extended(self._reach_real, self._reach_ghost,
+                                                   "scalar"), dtype=np.float64)
+        ni, nj = _grid_real_pairs_loop(xe, reach, n, float(self.radius), new_e)
+        self.pairs_i, self.pairs_j = _merge_pairs_loop(ti, tj, ni, nj)
+        self._grown = True
         return True
 
     def extended(self, a_real: np.ndarray, a_ghost: np.ndarray,
@@ -602,7 +698,7 @@ def _candidate_pairs(xe: Array, reach: Array, n: int, radius: float
         nx, ny = _grid_shape(xe, float(radius))[:2]
         if nx * ny <= 8 * xe.shape[0] + 64:  # not a sparse cloud (a far-flung particle)
             return _grid_real_pairs_loop(xe, np.ascontiguousarray(reach, dtype=np.float64),
-                                         int(n), float(radius))
+                                         int(n), float(radius), _NO_MASK)
     if xe.shape[0] > 1 and radius > 0.0:
         # An unbalanced, uncompacted tree builds and queries ~1.7x faster here (3 600
         # points, 1.4e5 pairs: 8.3 -> 4.9 ms); the pairs are the same, sorted after.
@@ -751,6 +847,8 @@ def _pair_sums_numpy(i: IntArray, j: IntArray, n: int, dx: Array, hij: Array, ka
         ev += np.bincount(i[far], weights=(mj * w_ev)[far], minlength=ne)[:n]
     return _PairSums(A=A, Gv=Gv, Gs=Gs, Fs=Fs, Fv=Fv, es=es, ev=ev, Fr=Fr)
 
+
+_NO_MASK = np.zeros(0, dtype=np.bool_)
 
 try:  # Numba is optional: the NumPy backend gives the same numbers.
     import numba as _nb
@@ -952,11 +1050,11 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
 
     @_nb.njit(cache=True)
     def _needs_build_loop(xr, xr0, hr, reach_r, xg, xg0, hg, reach_g, support,
-                          radius):  # pragma: no cover
+                          radius, factor):  # pragma: no cover
         """NeighbourSearch._needs_build past the key check, in one pass."""
         d2r, hr_max, slack_r = _motion_bounds(xr, xr0, hr, reach_r, support)
         d2g, hg_max, slack_g = _motion_bounds(xg, xg0, hg, reach_g, support)
-        dmax2 = 2.0 * np.sqrt(max(d2r, d2g))
+        dmax2 = factor * np.sqrt(max(d2r, d2g))
         return (dmax2 + support * max(hr_max, hg_max) > radius
                 or dmax2 > min(slack_r, slack_g))
 
@@ -982,10 +1080,12 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
         return int((x1 - x0) / side) + 1, int((y1 - y0) / side) + 1, x0, y0, side
 
     @_nb.njit(cache=True)
-    def _grid_real_pairs_loop(x, reach, n, R):  # pragma: no cover
+    def _grid_real_pairs_loop(x, reach, n, R, new):  # pragma: no cover
         """Pairs (i, j), i < j, i < n, |xᵢ − xⱼ| < (reachᵢ + reachⱼ)/2 ≤ R, sorted by
         (i, j): the points binned (a counting sort) in square cells of side R, each real
-        point paired with the later points of its 3 × 3 cells (insertion-sorted)."""
+        point paired with the later points of its 3 × 3 cells (insertion-sorted). With a
+        mask ``new`` (one flag per point), only the pairs with a new point."""
+        some = new.shape[0] > 0
         N = x.shape[0]
         if N == 0 or n == 0:
             return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
@@ -1015,7 +1115,7 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
                 c = cell[i] + (dc // 3 - 1) * nyp + (dc % 3 - 1)
                 for q in range(start[c], start[c + 1]):
                     j = members[q]
-                    if j <= i:
+                    if j <= i or (some and not (new[i] or new[j])):
                         continue
                     d0, d1 = xi - x[j, 0], yi - x[j, 1]
                     lim = 0.5 * (ri + reach[j])
@@ -1045,6 +1145,49 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
                 pi[k] = i
                 k += 1
         return pi, out_j[:total].copy()
+
+    @_nb.njit(cache=True)
+    def _translate_pairs_loop(pi, pj, n0, nmr0, ng0, mirror_ghost0, n1, nmr1, ng1, gmap,
+                              mg_pos):  # pragma: no cover
+        """The candidate pairs in the extended indexing after particles were appended and
+        the ghosts changed (see NeighbourSearch._extend); pairs with a ghost that left are
+        dropped. Order preserving: the list stays sorted by (i, j)."""
+        m = pi.shape[0]
+        oi = np.empty(m, dtype=np.int64)
+        oj = np.empty(m, dtype=np.int64)
+        k = 0
+        for c in range(m):
+            j = pj[c]
+            if j < n0:
+                jn = j
+            elif j < n0 + nmr0:
+                jn = n1 + (j - n0)  # old mirrors stay in front of the new ones
+            elif j < n0 + nmr0 + ng0:
+                g = gmap[j - n0 - nmr0]
+                jn = -1 if g < 0 else n1 + nmr1 + g
+            else:
+                g = gmap[mirror_ghost0[j - n0 - nmr0 - ng0]]
+                jn = -1 if g < 0 or mg_pos[g] < 0 else n1 + nmr1 + ng1 + mg_pos[g]
+            if jn >= 0:
+                oi[k], oj[k] = pi[c], jn
+                k += 1
+        return oi[:k].copy(), oj[:k].copy()
+
+    @_nb.njit(cache=True)
+    def _merge_pairs_loop(ai, aj, bi, bj):  # pragma: no cover
+        """Merge two disjoint pair lists sorted by (i, j)."""
+        na, nb = ai.shape[0], bi.shape[0]
+        oi = np.empty(na + nb, dtype=np.int64)
+        oj = np.empty(na + nb, dtype=np.int64)
+        p = q = 0
+        for k in range(na + nb):
+            if q >= nb or (p < na and (ai[p] < bi[q] or (ai[p] == bi[q] and aj[p] < bj[q]))):
+                oi[k], oj[k] = ai[p], aj[p]
+                p += 1
+            else:
+                oi[k], oj[k] = bi[q], bj[q]
+                q += 1
+        return oi, oj
 
     @_nb.njit(cache=True)
     def _active_pairs_loop(pi, pj, xe, he, support):  # pragma: no cover
@@ -1379,7 +1522,8 @@ def compute_rates(particles: ParticleSet, mode: GeometryMode,
     ng = 0 if g is None else len(g)
     xg = np.zeros((0, 2)) if g is None else np.asarray(g.x, dtype=np.float64)
     hg = np.zeros(0) if g is None else np.asarray(g.h, dtype=np.float64)
-    rebuilt = search.update(x, h, mode, xg, hg, None if g is None else g.ids)
+    rebuilt = search.update(x, h, mode, xg, hg, None if g is None else g.ids,
+                            particles.id)
     # extended arrays
     t1 = time.perf_counter()
     if opt.backend == "numba" and HAVE_NUMBA:

@@ -246,6 +246,54 @@ def test_reuse_decision_compiled_equals_numpy(mode, monkeypatch):
     assert 1 < sum(decisions[0]) < 40
 
 
+def test_neighbour_list_follows_appended_particles_and_changing_ghosts(mode):
+    """Conversions append particles and change the ghost set; the list follows them
+    (NeighbourSearch._extend) instead of rebuilding. Over a random walk with appends, ghosts
+    leaving and coming, moves and growing h, the rates with the kept list equal bit for bit
+    those with a list built afresh at every step (same pairs in the same order), the kept
+    list holds every pair within κ h_ij, and most layout changes were followed, not rebuilt."""
+    rng = np.random.default_rng(13)
+    ps = make_block(mode, nx=10, ny=8, seed=9, random_state=True)
+    pool = make_block(mode, nx=10, ny=4, seed=10, random_state=True)  # ghost candidates
+    pool.x = pool.x + np.array([0.0, 8 * DX])
+    pool_ids = np.arange(pool.n) * 7 + 3  # increasing, not contiguous
+    on = rng.uniform(size=pool.n) < 0.7
+    kept = sph.NeighbourSearch(support=2.0, skin=0.2)
+    opt = sph.SPHOptions(skin=0.2)
+    changes = 0
+    for step in range(40):
+        if step and step % 3 == 0:  # a "conversion": new particles and a new ghost set
+            k = int(rng.integers(1, 4))
+            src = rng.choice(pool.n, k, replace=False)
+            ps.append(m=pool.m[src], rho=pool.rho[src], rho0=pool.rho0[src],
+                      x=pool.x[src] + rng.normal(0.0, 0.05 * DX, (k, 2)), v=pool.v[src],
+                      h=pool.h[src], h0=pool.h0[src], sdev=pool.sdev[src], p=pool.p[src],
+                      q=pool.q[src], c=pool.c[src])
+            on[src] = False
+            flip = rng.uniform(size=pool.n) < 0.08
+            on ^= flip
+            changes += 1
+        g = np.flatnonzero(on)
+        ghosts = sph.GhostSet(x=pool.x[g], v=pool.v[g], m=pool.m[g], rho=pool.rho[g],
+                              h=pool.h[g], c=pool.c[g], sdev=pool.sdev[g], p=pool.p[g],
+                              q=pool.q[g], ids=pool_ids[g])
+        a = sph.compute_rates(ps, mode, opt, ghosts, kept)
+        b = sph.compute_rates(ps, mode, opt, ghosts, sph.NeighbourSearch(support=2.0,
+                                                                         skin=0.2))
+        for name in ("D", "dv_dt", "de_dt", "ghost_force"):
+            assert np.array_equal(getattr(a, name), getattr(b, name)), (step, name)
+        xe = kept.extended(ps.x, ghosts.x)
+        he = kept.extended(ps.h, ghosts.h, "scalar")
+        i, j, _, _ = kept.active_pairs(xe, he)
+        assert np.all(np.diff(i * (xe.shape[0] + 1) + j) > 0)  # sorted, unique
+        assert (_labels(kept, ps.n, len(ghosts), i, j)
+                == _brute_labels(mode, ps.x, ps.h, ghosts.x, ghosts.h, 2.0)), step
+        ps.x = np.abs(ps.x + rng.normal(0.0, 0.01 * DX, ps.x.shape))
+        pool.x = np.abs(pool.x + rng.normal(0.0, 0.01 * DX, pool.x.shape))
+        ps.h = np.where(rng.uniform(size=ps.n) < 0.1, ps.h * 1.02, ps.h)
+    assert kept.n_extends >= changes // 2 and kept.n_builds < changes
+
+
 # ------------------------------------------------------------------------------ gradient
 
 
