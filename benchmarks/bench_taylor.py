@@ -128,8 +128,8 @@ def main() -> None:
                      f"{r['setup_s']:.2f} | {r['us_per_point_step']:.3f} | {r['L_mm']:.2f} | "
                      f"{r['D_mm']:.2f} | {r['W_mm']:.2f} | {r['energy_error']:.1e} |")
     if ratios:
-        lines += ["", "Coupled over pure-SPH wall time, per round (the two runs of a round are "
-                  "minutes apart at most) and the median:", "",
+        lines += ["", "Coupled over pure-SPH wall time, per round (the runs of one resolution are "
+                  "back to back) and the median:", "",
                   "| res | to rest | rounds | median |", "|---|---|---|---|"]
         for res, rr in ratios.items():
             lines.append(f"| {res} | {'yes' if res <= args.full_to else 'no'} | "
