@@ -764,17 +764,22 @@ def any_point_within(q, pts, dist):  # pragma: no cover
         return out
     order = np.argsort(pts[:, 0])
     xs = pts[order, 0]
-    d2 = dist * dist
     for i in range(k):
-        lo = np.searchsorted(xs, q[i, 0] - dist)
-        hi = np.searchsorted(xs, q[i, 0] + dist, side="right")
-        for j in range(lo, hi):
-            p = order[j]
-            dx, dy = pts[p, 0] - q[i, 0], pts[p, 1] - q[i, 1]
-            if dx * dx + dy * dy < d2:
-                out[i] = True
-                break
+        out[i] = _near_sorted(pts, order, xs, q[i, 0], q[i, 1], dist)
     return out
+
+
+@numba.njit(cache=True)
+def _near_sorted(pts, order, xs, qx, qy, dist):  # pragma: no cover
+    """Is a point of ``pts`` closer than ``dist`` to (qx, qy)? ``order`` sorts the points by
+    their first coordinate, ``xs`` = those coordinates in that order."""
+    d2 = dist * dist
+    for j in range(np.searchsorted(xs, qx - dist), np.searchsorted(xs, qx + dist, side="right")):
+        p = order[j]
+        dx, dy = pts[p, 0] - qx, pts[p, 1] - qy
+        if dx * dx + dy * dy < d2:
+            return True
+    return False
 
 
 @numba.njit(cache=True)
@@ -789,7 +794,6 @@ def sliding_surface_candidates(cand, cells, x, flagged, wall_p, wall_n, wall_tol
     state = np.zeros(x.shape[0], dtype=np.int8)  # 0 unknown, 1 on the surface, 2 not
     order = np.argsort(px[:, 0])
     xs = px[order, 0]
-    d2 = dist * dist
     out = np.zeros(cand.shape[0], dtype=np.bool_)
     for k in range(cand.shape[0]):
         count = 0
@@ -802,14 +806,7 @@ def sliding_surface_candidates(cand, cells, x, flagged, wall_p, wall_n, wall_tol
                             + (x[nd, 1] - wall_p[w, 1]) * wall_n[w, 1] <= wall_tol):
                         on = True
                 if not on:
-                    lo = np.searchsorted(xs, x[nd, 0] - dist)
-                    hi = np.searchsorted(xs, x[nd, 0] + dist, side="right")
-                    for j in range(lo, hi):
-                        p = order[j]
-                        dx, dy = px[p, 0] - x[nd, 0], px[p, 1] - x[nd, 1]
-                        if dx * dx + dy * dy < d2:
-                            on = True
-                            break
+                    on = _near_sorted(px, order, xs, x[nd, 0], x[nd, 1], dist)
                 state[nd] = 1 if on else 2
             if state[nd] == 1:
                 count += 1

@@ -44,6 +44,19 @@ def make_block(mode: str, nx: int = 12, ny: int = 10, jitter: float = 0.25, seed
     return ps
 
 
+def split_block(ps: sph.ParticleSet, cut: float = 5 * DX):
+    """The block's particles below y = cut as real particles, the others as ghosts:
+    (indices of the real ones, the real ParticleSet, the GhostSet)."""
+    real = ps.x[:, 1] < cut
+    sl, gi = np.flatnonzero(real), np.flatnonzero(~real)
+    sub = sph.ParticleSet()
+    sub.append(m=ps.m[sl], rho=ps.rho[sl], rho0=ps.rho0[sl], x=ps.x[sl], v=ps.v[sl],
+               h=ps.h[sl], h0=ps.h0[sl], sdev=ps.sdev[sl], p=ps.p[sl], q=ps.q[sl], c=ps.c[sl])
+    ghosts = sph.GhostSet(x=ps.x[gi], v=ps.v[gi], m=ps.m[gi], rho=ps.rho[gi], h=ps.h[gi],
+                          c=ps.c[gi], sdev=ps.sdev[gi], p=ps.p[gi], q=ps.q[gi], ids=gi)
+    return sl, sub, ghosts
+
+
 # ------------------------------------------------------------------------------ kernel
 
 
@@ -383,13 +396,7 @@ def test_extended_arrays_compiled_equal_numpy(mode):
     """The compiled builder of the extended arrays (real, mirrors, ghosts, mirrored ghosts)
     gives bit for bit the NumPy reference's arrays, with mirrors of both kinds present."""
     ps = make_block(mode, seed=8, random_state=True)
-    real = ps.x[:, 1] < 5 * DX
-    sl, gi = np.flatnonzero(real), np.flatnonzero(~real)
-    sub = sph.ParticleSet()
-    sub.append(m=ps.m[sl], rho=ps.rho[sl], rho0=ps.rho0[sl], x=ps.x[sl], v=ps.v[sl],
-               h=ps.h[sl], h0=ps.h0[sl], sdev=ps.sdev[sl], p=ps.p[sl], q=ps.q[sl], c=ps.c[sl])
-    ghosts = sph.GhostSet(x=ps.x[gi], v=ps.v[gi], m=ps.m[gi], rho=ps.rho[gi], h=ps.h[gi],
-                          c=ps.c[gi], sdev=ps.sdev[gi], p=ps.p[gi], q=ps.q[gi], ids=gi)
+    _, sub, ghosts = split_block(ps)
     opt = sph.SPHOptions()
     for g in (None, ghosts):
         search = sph.NeighbourSearch(support=opt.support, skin=opt.skin)
@@ -415,16 +422,9 @@ def test_ghosts_give_but_do_not_receive(mode):
     """Splitting a block into real particles and ghosts leaves the real particles' rates."""
     ps = make_block(mode, seed=7, random_state=True)
     full = sph.compute_rates(ps, mode)
-    real = ps.x[:, 1] < 5 * DX
-    sub = sph.ParticleSet()
-    sl = np.flatnonzero(real)
-    sub.append(m=ps.m[sl], rho=ps.rho[sl], rho0=ps.rho0[sl], x=ps.x[sl], v=ps.v[sl],
-               h=ps.h[sl], h0=ps.h0[sl], sdev=ps.sdev[sl], p=ps.p[sl], q=ps.q[sl], c=ps.c[sl])
-    gi = np.flatnonzero(~real)
-    ghosts = sph.GhostSet(x=ps.x[gi], v=ps.v[gi], m=ps.m[gi], rho=ps.rho[gi], h=ps.h[gi],
-                          c=ps.c[gi], sdev=ps.sdev[gi], p=ps.p[gi], q=ps.q[gi], ids=gi)
+    sl, sub, ghosts = split_block(ps)
     part = sph.compute_rates(sub, mode, ghosts=ghosts)
-    assert part.n_ghosts == gi.size
+    assert part.n_ghosts == len(ghosts) == ps.n - sl.size
     for name in ("D", "dv_dt"):
         u, w = getattr(full, name)[sl], getattr(part, name)
         np.testing.assert_allclose(w, u, atol=1.0e-11 * np.abs(u).max(), err_msg=name)
@@ -437,13 +437,7 @@ def test_ghost_reaction_conserves_momentum_and_energy():
     (a few ulp of the sum of the absolute terms)."""
     mode = "plane_strain"
     ps = make_block(mode, seed=7, random_state=True)
-    real = ps.x[:, 1] < 5 * DX
-    sl, gi = np.flatnonzero(real), np.flatnonzero(~real)
-    sub = sph.ParticleSet()
-    sub.append(m=ps.m[sl], rho=ps.rho[sl], rho0=ps.rho0[sl], x=ps.x[sl], v=ps.v[sl],
-               h=ps.h[sl], h0=ps.h0[sl], sdev=ps.sdev[sl], p=ps.p[sl], q=ps.q[sl], c=ps.c[sl])
-    ghosts = sph.GhostSet(x=ps.x[gi], v=ps.v[gi], m=ps.m[gi], rho=ps.rho[gi], h=ps.h[gi],
-                          c=ps.c[gi], sdev=ps.sdev[gi], p=ps.p[gi], q=ps.q[gi], ids=gi)
+    _, sub, ghosts = split_block(ps)
     for backend in ("numpy", "numba"):
         r = sph.compute_rates(sub, mode, sph.SPHOptions(backend=backend), ghosts=ghosts)
         f_p = sub.m[:, None] * r.dv_dt
