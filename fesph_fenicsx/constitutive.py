@@ -184,8 +184,9 @@ def _min_stable_step_kernel(rho, p, rho0, c0, s, gamma0, G, length, v):  # pragm
         cl = math.sqrt(cb * cb + 4.0 * G[i] / (3.0 * rho[i]))
         speed = math.sqrt(v[i, 0] ** 2 + v[i, 1] ** 2)
         dt = length[i] / (cl + speed)
-        if not dt >= out:  # a NaN wins, as with np.min
-            out = dt
+        if math.isnan(dt):  # a NaN wins, as with np.min
+            return dt
+        out = min(out, dt)
     return out
 
 

@@ -346,7 +346,7 @@ def slide_line_correct(xs: npt.ArrayLike, vs: npt.ArrayLike, ms: npt.ArrayLike,
 # --------------------------------------------------------------------------------------------
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def shifted_segments(xn, seg, R):  # pragma: no cover
     """Segments pushed out along their outward normal by R (m): the surface a particle
     centre of radius ≤ R touches. Returns (length (S,), normal (S, 2), end points (2S, 2):
@@ -1018,9 +1018,9 @@ class GhostSearch:
     Between builds the list follows the conversions instead of being rebuilt: deactivated
     cells leave it (a ghost is an active cell), and particles appended at the end (converted
     cells) bring the active cells within R of them at that moment, with their positions then
-    as their reference. A centroid may then have moved up to d_max since the build before
-    such a particle was placed, so the reuse test becomes 3 d_max + κ(…)/2 ≤ R until the next
-    build. Any other change of the particle set (a removal) rebuilds. Candidates outside
+    as their reference. A centroid had moved up to d_ext (the d_max of that moment) when
+    such a particle was placed, so the reuse test becomes 2 d_max + d_ext + κ(…)/2 ≤ R until
+    the next build. Any other change of the particle set (a removal) rebuilds. Candidates outside
     every support have no pair in the SPH sums, so they change nothing but the order of
     summation (and not even that: the candidates stay sorted by cell).
 
@@ -1038,7 +1038,7 @@ class GhostSearch:
         self._radius = -1.0
         self._n_particles = -1
         self._ids = (-1, -1)  # ids of the first and last particle the list knows
-        self._grown = False  # particles were appended since the build
+        self._d_ext = 0.0  # largest d_max at an append since the build, m
         self._xp0 = np.zeros((0, 2))
         self._xn0 = np.zeros((0, 2))
 
@@ -1050,7 +1050,7 @@ class GhostSearch:
             self.cells = np.zeros(0, dtype=np.int64)
             return self.cells
         h_cell = _max_cell_h(fe.area0, fe.par.rho0, fe.state.rho, fe.active, float(h_factor),
-                             _inv_nu(fe))
+                             _inv_nu(fe)) * (1.0 + 1e-12)  # LLVM's power vs NumPy's h
         reach = support * 0.5 * (float(P.h.max()) + h_cell)
         n0 = self._n_particles
         known = (n0 > 0 and P.n >= n0
@@ -1061,7 +1061,7 @@ class GhostSearch:
             keep = fe.active[self.cells]
             if not keep.all():
                 self.cells = self.cells[keep]
-            if (3.0 if self._grown else 2.0) * self._displacement(fe, P) + reach <= self._radius:
+            if 2.0 * self._displacement(fe, P) + self._d_ext + reach <= self._radius:
                 return self.cells
         act = np.flatnonzero(fe.active)
         self._radius = (1.0 + self.skin) * reach
@@ -1073,12 +1073,17 @@ class GhostSearch:
         self._xp0 = P.x.copy()
         self._n_particles = P.n
         self._ids = (int(P.id[0]), int(P.id[P.n - 1]))
-        self._grown = False
+        self._d_ext = 0.0
         self.n_builds += 1
         return self.cells
 
     def _append(self, fe, P, n0: int) -> None:
         """Particles n0.. were appended: add the active cells within R of them."""
+        # a cell left out now can close in by the new particle's move from now (≤ d_max
+        # later) plus its centroid's, ≤ d_max(later) + d_max(now) from the build
+        d_now = max(_max_displacement(np.ascontiguousarray(P.x[:n0]), self._xp0),
+                    _max_displacement(fe.x, self._xn0))
+        self._d_ext = max(self._d_ext, d_now)
         act = np.flatnonzero(fe.active)
         near = any_point_within(fe.node_mean(fe.x, act), np.ascontiguousarray(P.x[n0:]),
                                 self._radius)
@@ -1086,7 +1091,6 @@ class GhostSearch:
         self._xp0 = np.concatenate([self._xp0, P.x[n0:]])
         self._n_particles = P.n
         self._ids = (int(P.id[0]), int(P.id[P.n - 1]))
-        self._grown = True
         self.n_appends += 1
 
     def _displacement(self, fe, P) -> float:
@@ -1111,16 +1115,14 @@ def _max_cell_h(area0, rho0, rho, active, h_factor, inv_nu):  # pragma: no cover
 
 
 @numba.njit(cache=True)
-def _ghost_fields(x, v, cells, c, cell_mass, rho, p, area0, rho0, c0, s, gamma0, h_factor,
-                  inv_nu):  # pragma: no cover
-    """Node-mean position and velocity, mass, density, h (eq. 2) and bulk sound speed of
-    the cells ``c`` as ghost particles."""
+def _ghost_fields(x, v, cells, c, cell_mass, rho, p, rho0, c0, s, gamma0):  # pragma: no cover
+    """Node-mean position and velocity, mass, density and bulk sound speed of the cells
+    ``c`` as ghost particles."""
     k = c.shape[0]
     xg = np.empty((k, 2))
     vg = np.empty((k, 2))
     mg = np.empty(k)
     rg = np.empty(k)
-    hg = np.empty(k)
     cg = np.empty(k)
     for i in range(k):
         e = c[i]
@@ -1130,14 +1132,13 @@ def _ghost_fields(x, v, cells, c, cell_mass, rho, p, area0, rho0, c0, s, gamma0,
             vg[i, j] = (v[a, j] + v[b, j] + v[d, j]) / 3.0
         mg[i] = cell_mass[e]
         rg[i] = rho[e]
-        hg[i] = h_factor * np.sqrt(area0[e]) * (rho0[e] / rho[e]) ** inv_nu
         cg[i] = bulk_sound_speed_point(rho[e], p[e], rho0[e], c0[e], s[e], gamma0[e])
-    return xg, vg, mg, rg, hg, cg
+    return xg, vg, mg, rg, cg
 
 
 def _cell_h(fe, c: IntArray, h_factor: float) -> Array:
-    """h of cells ``c`` as ghosts: eq. (2) with h₀ = h_factor √A₀ (the NumPy reference of
-    :func:`_max_cell_h` and :func:`_ghost_fields`)."""
+    """h of cells ``c`` as ghosts: eq. (2) with h₀ = h_factor √A₀ (NumPy; the reference of
+    :func:`_max_cell_h`)."""
     from .sph import smoothing_length
 
     return smoothing_length(h_factor * np.sqrt(fe.area0[c]), fe.par.rho0[c], fe.state.rho[c],
@@ -1158,9 +1159,9 @@ def fe_ghosts(fe, cells: IntArray, h_factor: float):
     data = None
     if c.size:
         st, par = fe.state, fe.par
-        xg, vg, mg, rhog, hg, cg = _ghost_fields(
-            fe.x, fe.v, fe.cells, c, fe.cell_mass, st.rho, st.p, fe.area0, par.rho0, par.c0,
-            par.s, par.gamma0, float(h_factor), _inv_nu(fe))
+        xg, vg, mg, rhog, cg = _ghost_fields(fe.x, fe.v, fe.cells, c, fe.cell_mass, st.rho,
+                                             st.p, par.rho0, par.c0, par.s, par.gamma0)
+        hg = _cell_h(fe, c, h_factor)  # NumPy's power: LLVM's differs in the last bit
         data = (xg, vg, mg, rhog, hg, cg, st.sdev[c], st.p[c], st.q[c],
                 ghost_ids(fe.comm.rank, c))
     parts = allgather(fe.comm, data)
@@ -1196,13 +1197,18 @@ def ghost_reaction(fe, ghosts, ghost_force: Array) -> Array:
 @numba.njit(cache=True)
 def _ghost_reaction_kernel(ids, rank, bits, cells, force, out):  # pragma: no cover
     """Add a third of each of this rank's ghosts' force to its cell's nodes (the ghost sits
-    at the centroid: φ_a = 1/3 each)."""
+    at the centroid: φ_a = 1/3 each), summed vertex slot by vertex slot in ghost order (the
+    order of one ``np.bincount`` per slot, so the sums are the same to the bit)."""
     mask = (1 << bits) - 1
-    for g in range(ids.shape[0]):
-        if ids[g] >> bits != rank:
-            continue
-        c = ids[g] & mask
-        fx, fy = force[g, 0] / 3.0, force[g, 1] / 3.0
-        for a in range(3):
-            out[cells[c, a], 0] += fx
-            out[cells[c, a], 1] += fy
+    part = np.zeros((out.shape[0], 2))
+    for a in range(3):
+        part[:] = 0.0
+        for g in range(ids.shape[0]):
+            if ids[g] >> bits != rank:
+                continue
+            node = cells[ids[g] & mask, a]
+            part[node, 0] += force[g, 0] / 3.0
+            part[node, 1] += force[g, 1] / 3.0
+        for k in range(out.shape[0]):
+            out[k, 0] += part[k, 0]
+            out[k, 1] += part[k, 1]

@@ -411,7 +411,11 @@ class Simulation:
                     gs = fe_ghosts(self.fe, self.ghost_search.cells, h_factor)
             self._last_ghosts = gs
             search = self.search if gs is not None or not self._coupled else self.search_plain
-            rates = compute_rates(P, self.mode, self.settings.sph, gs, search)
+            try:
+                rates = compute_rates(P, self.mode, self.settings.sph, gs, search)
+            except FloatingPointError as err:  # replicated particles: on every rank alike
+                raise InstabilityError(f"run stopped at t = {self.t:.6e} s, step {self.n}: "
+                                       f"{err}") from err
         self.timers.seconds["neighbours"] += rates.timings["neighbours"]
         self.timers.calls["neighbours"] += 1
         return rates

@@ -443,9 +443,10 @@ class NeighbourSearch:
     that now needs a mirror (r < κ max h) had one.
     It is rebuilt when that fails or when the mode changes, or the particles other than by
     an append; particles appended and ghosts that change (a conversion in the coupled
-    method) are followed without a rebuild (:meth:`_extend`, then 3·d_max in the tests
-    above until the next build). The candidates come from a cell grid of side R (compiled)
-    or a k-d tree (NumPy backend, sparse clouds).
+    method) are followed without a rebuild (:meth:`_extend`, then 2·d_max + d_ext in the
+    tests above until the next build, d_ext the largest d_max at an extension). The
+    candidates come from a cell grid of side R (compiled) or a k-d tree (without Numba, and
+    for sparse clouds).
 
     Attributes:
         n_builds: number of builds. n_extends: number of extensions. n_calls: number of
@@ -473,7 +474,7 @@ class NeighbourSearch:
         self._reach_real = np.zeros(0)
         self._reach_ghost = np.zeros(0)
         self._margin = 0.0  # skin κ h_max of the build, m
-        self._grown = False  # extended since the build: reuse test with 3 d_max
+        self._d_ext = 0.0  # largest d_max at an extension since the build, m (see _extend)
         self._real_ids: IntArray | None = None
         self._ghost_ids: IntArray | None = None
         self.n_extends = 0
@@ -490,7 +491,7 @@ class NeighbourSearch:
             return bool(_needs_build_loop(x_real, self._x_real0, h_real, self._reach_real,
                                           x_ghost, self._x_ghost0, h_ghost, self._reach_ghost,
                                           float(self.support), float(self.radius),
-                                          3.0 if self._grown else 2.0))
+                                          float(self._d_ext)))
         d2 = 0.0
         if x_real.shape[0]:
             d = x_real - self._x_real0
@@ -502,7 +503,7 @@ class NeighbourSearch:
         # Each point's own slack (see update): a pair that is now within κ h_ij was kept.
         slack = min(float((self._reach_real - self.support * h_real).min(initial=np.inf)),
                     float((self._reach_ghost - self.support * h_ghost).min(initial=np.inf)))
-        dmax2 = (3.0 if self._grown else 2.0) * np.sqrt(d2)
+        dmax2 = 2.0 * np.sqrt(d2) + self._d_ext
         return dmax2 + self.support * hmax > self.radius or dmax2 > slack
 
     def update(self, x_real: Array, h_real: Array, mode: GeometryMode,
@@ -555,7 +556,7 @@ class NeighbourSearch:
         self._x_real0 = x_real.copy()
         self._x_ghost0 = x_ghost.copy()
         self._key = key
-        self._grown = False
+        self._d_ext = 0.0
         self._real_ids = None if real_ids is None else np.array(real_ids)
         self._ghost_ids = gid
         self.n_builds += 1
@@ -568,8 +569,8 @@ class NeighbourSearch:
         Mirrors are kept and made for the new points with r < R; old pairs are re-indexed
         in order, the pairs with a new point (its reach ρ = κ h + the build's margin) come
         from the cell grid, and the two sorted lists are merged. New points' reference
-        positions are their present ones; an old point may have moved d_max since the build
-        before a new point was placed, so the reuse test takes 3 d_max from now until the
+        positions are their present ones; an old point had moved up to d_ext (the d_max of
+        now) when a new point was placed, so the reuse test takes 2 d_max + d_ext until the
         next build. Returns False (rebuild instead) when that does not apply."""
         n0, ng0 = self._x_real0.shape[0], self._x_ghost0.shape[0]
         n, ng = x_real.shape[0], x_ghost.shape[0]
@@ -604,10 +605,21 @@ class NeighbourSearch:
         old_mirrors = (self.mirror_real, self.mirror_ghost)
         self.mirror_real, self.mirror_ghost = mr, mg
         xe = np.ascontiguousarray(self.extended(x_real, x_ghost), dtype=np.float64)
+        if not np.isfinite(xe).all():  # the rebuild reports it
+            self.mirror_real, self.mirror_ghost = old_mirrors
+            return False
         nx, ny = _grid_shape(xe, float(self.radius))[:2]
         if nx * ny > 8 * xe.shape[0] + 64:  # a sparse cloud: the rebuild takes the tree
             self.mirror_real, self.mirror_ghost = old_mirrors
             return False
+        # The old points' largest displacement now: a pair with a new point, left out now,
+        # can close in by its new point's move since now (≤ d_max later) plus the old
+        # point's, ≤ d_max(later) + d_max(now) from their references.
+        old_real = np.ascontiguousarray(x_real[:n0])
+        stay_g = gmap >= 0
+        d_now = max(_max_row_distance(old_real, self._x_real0),
+                    _max_row_distance(np.ascontiguousarray(x_ghost[gmap[stay_g]]),
+                                      self._x_ghost0[stay_g]))
         mg_pos = np.full(ng, -1, dtype=np.int64)
         mg_pos[mg] = np.arange(mg.size)
         ti, tj = _translate_pairs_loop(self.pairs_i, self.pairs_j, n0, nmr0, ng0,
@@ -630,7 +642,7 @@ class NeighbourSearch:
                                                    "scalar"), dtype=np.float64)
         ni, nj = _grid_real_pairs_loop(xe, reach, n, float(self.radius), new_e)
         self.pairs_i, self.pairs_j = _merge_pairs_loop(ti, tj, ni, nj)
-        self._grown = True
+        self._d_ext = max(self._d_ext, d_now)
         return True
 
     def extended(self, a_real: np.ndarray, a_ghost: np.ndarray,
@@ -687,6 +699,16 @@ def _sorted_real_pairs_numpy(pairs: IntArray, n: int, x: Array, reach: Array
     return np.divmod(ij, ne)
 
 
+def _check_finite_points(xe: Array) -> None:
+    """A non-finite position would index the cell grid out of bounds: stop with its name."""
+    ok = np.isfinite(xe).all(axis=1)
+    if not ok.all():
+        k = int(np.flatnonzero(~ok)[0])
+        raise FloatingPointError(f"neighbour search: point {k} of the extended set (reals "
+                                 f"first, then mirrors and ghosts) has the non-finite "
+                                 f"position {xe[k].tolist()} m (an unstable run?)")
+
+
 def _candidate_pairs(xe: Array, reach: Array, n: int, radius: float
                      ) -> tuple[IntArray, IntArray]:
     """The neighbour list's pairs: (i, j), i < j, i < n, |xᵢ − xⱼ| < (reachᵢ + reachⱼ)/2,
@@ -694,6 +716,7 @@ def _candidate_pairs(xe: Array, reach: Array, n: int, radius: float
     ~4x faster than the k-d tree below and without the pairs of two ghosts or mirrors;
     NumPy backend: a k-d tree's pairs within ``radius``, filtered and sorted."""
     xe = np.ascontiguousarray(xe, dtype=np.float64)
+    _check_finite_points(xe)
     if HAVE_NUMBA and radius > 0.0 and xe.shape[0]:
         nx, ny = _grid_shape(xe, float(radius))[:2]
         if nx * ny <= 8 * xe.shape[0] + 64:  # not a sparse cloud (a far-flung particle)
@@ -1050,13 +1073,22 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
 
     @_nb.njit(cache=True)
     def _needs_build_loop(xr, xr0, hr, reach_r, xg, xg0, hg, reach_g, support,
-                          radius, factor):  # pragma: no cover
+                          radius, d_ext):  # pragma: no cover
         """NeighbourSearch._needs_build past the key check, in one pass."""
         d2r, hr_max, slack_r = _motion_bounds(xr, xr0, hr, reach_r, support)
         d2g, hg_max, slack_g = _motion_bounds(xg, xg0, hg, reach_g, support)
-        dmax2 = factor * np.sqrt(max(d2r, d2g))
+        dmax2 = 2.0 * np.sqrt(max(d2r, d2g)) + d_ext
         return (dmax2 + support * max(hr_max, hg_max) > radius
                 or dmax2 > min(slack_r, slack_g))
+
+    @_nb.njit(cache=True)
+    def _max_row_distance(x, x0):  # pragma: no cover
+        """max |x − x0| over the rows (0 for none), m."""
+        d2 = 0.0
+        for i in range(x.shape[0]):
+            dx, dy = x[i, 0] - x0[i, 0], x[i, 1] - x0[i, 1]
+            d2 = max(d2, dx * dx + dy * dy)
+        return np.sqrt(d2)
 
     @_nb.njit(cache=True)
     def _motion_bounds(x, x0, h, reach, support):  # pragma: no cover

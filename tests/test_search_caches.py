@@ -299,8 +299,9 @@ def test_ghost_search_covers_every_cell_in_a_particle_support(skin):
 
 
 def test_ghost_fields_match_the_numpy_reference():
-    """The compiled ghost data (node means, h of eq. 2, bulk sound speed) and the largest
-    ghost h equal their NumPy references on a deformed coupled Taylor mesh."""
+    """The compiled ghost data (node means, bulk sound speed) equal their NumPy references
+    on a deformed coupled Taylor mesh, and the largest ghost h (for the list's reach) the
+    NumPy h to round-off (LLVM's power may differ from NumPy's in the last bit)."""
     sim = Simulation(taylor_scene(MPI.COMM_WORLD, 1),
                      Settings(method="coupled", end_time=12e-6, rest_fraction=None))
     for _ in range(120):
@@ -308,14 +309,11 @@ def test_ghost_fields_match_the_numpy_reference():
     fe, hf = sim.fe, sim.settings.h_factor
     c = np.flatnonzero(fe.active)[::3]
     st, par = fe.state, fe.par
-    xg, vg, mg, rg, hg, cg = _ghost_fields(fe.x, fe.v, fe.cells, c, fe.cell_mass, st.rho,
-                                           st.p, fe.area0, par.rho0, par.c0, par.s,
-                                           par.gamma0, hf, _inv_nu(fe))
+    xg, vg, mg, rg, cg = _ghost_fields(fe.x, fe.v, fe.cells, c, fe.cell_mass, st.rho, st.p,
+                                       par.rho0, par.c0, par.s, par.gamma0)
     assert np.array_equal(xg, fe.node_mean(fe.x, c))
     assert np.array_equal(vg, fe.node_mean(fe.v, c))
     assert np.array_equal(mg, fe.cell_mass[c]) and np.array_equal(rg, st.rho[c])
-    # pow in LLVM and in NumPy may round differently: 2 ulp
-    np.testing.assert_allclose(hg, _cell_h(fe, c, hf), rtol=4e-16, atol=0.0)
     assert np.array_equal(cg, constitutive.bulk_sound_speed(st.rho[c], st.p[c], par.take(c)))
     act = np.flatnonzero(fe.active)
     np.testing.assert_allclose(
@@ -397,3 +395,38 @@ def test_sliding_surface_candidates_match_the_node_classification():
             hits += int(got.sum())
     assert sim.comm.allreduce(hits) > 0 and sim.particles.n > 0
     assert sim.comm.allreduce(checked) > hits
+
+
+def test_ghost_list_keeps_a_cell_that_closes_in_after_an_append():
+    """GhostSearch after an append: a cell's nodes move out and back past their build
+    positions while an appended particle, just beyond R from the centroid at the append,
+    closes in (and its h grows 2 %): the cell must be a candidate then."""
+    from types import SimpleNamespace as NS
+
+    from fesph_fenicsx.interface import GhostSearch
+
+    tri = np.array([[0.0, 0.0], [0.3, 0.0], [0.0, 0.3]])
+    a0 = 0.045
+    fe = NS(active=np.array([True]), area0=np.array([a0]), par=NS(rho0=np.array([1.0])),
+            state=NS(rho=np.array([1.0])), scene=NS(mode="plane_strain"),
+            cells=np.array([[0, 1, 2]]), x=tri.copy())
+    fe.node_mean = lambda x, c: x[fe.cells[c]].mean(axis=1)
+    hf = 1.0 / np.sqrt(a0)  # h of the cell = 1
+
+    def particles(x, h):
+        x = np.asarray(x, float)
+        return NS(n=x.shape[0], x=x, h=np.asarray(h, float), id=np.arange(x.shape[0]))
+
+    gs = GhostSearch(skin=0.1)
+    far = [50.0, 0.0]
+    assert gs.update(fe, particles([far], [1.0]), hf, 2.0).size == 0
+    fe.x = tri + np.array([0.066, 0.0])
+    c = fe.node_mean(fe.x, np.array([0]))[0]
+    xb = [c[0] - gs._radius - 1e-6, c[1]]
+    assert gs.update(fe, particles([far, xb], [1.0, 1.0]), hf, 2.0).size == 0
+    assert gs.n_appends == 1
+    fe.x = tri - np.array([0.059, 0.0])
+    cells = gs.update(fe, particles([far, [xb[0] + 0.059, xb[1]]], [1.0, 1.02]), hf, 2.0)
+    c = fe.node_mean(fe.x, np.array([0]))[0]
+    assert np.hypot(c[0] - xb[0] - 0.059, c[1] - xb[1]) < 2.0 * 0.5 * (1.02 + 1.0)
+    assert cells.tolist() == [0]

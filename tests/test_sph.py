@@ -307,6 +307,29 @@ def test_neighbour_list_follows_appended_particles_and_changing_ghosts(mode):
     assert kept.n_extends >= changes // 2 and kept.n_builds < changes
 
 
+def test_extended_list_keeps_a_pair_that_closes_in_after_the_extension():
+    """The reuse test after an extension must bound how far an old point moved since the
+    extension (≤ d_max now + d_max then), not just 3 d_max now: point a moves out and back
+    past its build position while an appended point b, just outside the list at the
+    extension, closes in and h grows 1 %. The pair must be in the list then (a review
+    found it missing with a 3 d_max rule)."""
+    ns = sph.NeighbourSearch(support=2.0, skin=0.1)
+    eg, eh, eid = np.zeros((0, 2)), np.zeros(0), np.zeros(0, np.int64)
+
+    def listed(x, h):
+        ns.update(np.asarray(x, float), np.asarray(h, float), "plane_strain", eg, eh, eid,
+                  np.arange(len(x)))
+        xe, he = ns.extended(np.asarray(x, float), eg), ns.extended(np.asarray(h), eh, "scalar")
+        return list(zip(*(a.tolist() for a in ns.active_pairs(xe, he)[:2])))
+
+    assert listed([[10.0, 0.0]], [1.0]) == []  # build: R = 2.2, margin 0.2
+    xa = 10.066
+    xb = xa - 2.2 - 1e-6  # appended just outside (ρ_a + ρ_b)/2 = 2.2
+    assert listed([[xa, 0.0], [xb, 0.0]], [1.0, 1.0]) == [] and ns.n_extends == 1
+    x = [[10.0 - 0.059, 0.0], [xb + 0.059, 0.0]]  # |x_ab| = 2.016 < κ h_ab = 2.02
+    assert listed(x, [1.01, 1.01]) == [(0, 1)]
+
+
 # ------------------------------------------------------------------------------ gradient
 
 

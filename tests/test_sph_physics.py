@@ -331,3 +331,18 @@ def test_bad_particle_density_stops_run(rho):
     msg = str(info.value)
     for w in (f"t = {sim.t:.6e} s", f"step {sim.n}", "particle 3", where):
         assert w in msg, (w, msg)
+
+
+def test_non_finite_particle_velocity_stops_run_with_time_and_step():
+    """A particle velocity gone non-finite (an acceleration blew up) moves the particle to a
+    non-finite position before the next health check: the neighbour search stops the run
+    with an InstabilityError naming the time, the step and the point, never a crash."""
+    comm = MPI.COMM_WORLD
+    sim = Simulation(taylor_scene(comm, 1), Settings(method="sph", lattice={0: (4, 20)}))
+    sim.step()
+    sim.a_particles[5] = np.nan
+    with pytest.raises(InstabilityError) as info:
+        for _ in range(2):
+            sim.step()
+    msg = str(info.value)
+    assert "step" in msg and "t = " in msg and ("non-finite" in msg or "particle 5" in msg)
