@@ -113,7 +113,7 @@ def run_one(comm, case: str, method: str, cell_size: float, figure_times, out_di
     }
     if comm.rank == 0 and not quiet:
         print(f"{case} / {method}: {wall:.1f} s, {sim.n} steps")
-        print(sim.timers.table())
+        print(sim.timers.table(wall))
     return summary, shots
 
 

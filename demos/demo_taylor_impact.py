@@ -140,7 +140,7 @@ def main(argv=None) -> dict:
     if comm.rank == 0:
         (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
         print(json.dumps(summary, indent=2))
-        print(sim.timers.table())
+        print(sim.timers.table(wall))
     return summary
 
 

@@ -158,12 +158,16 @@ class StageTimers:
     def __call__(self, name: str):
         return _Stage(self, name)
 
-    def table(self) -> str:
-        total = sum(self.seconds.values()) or 1.0
-        rows = [f"{'stage':<16}{'calls':>10}{'seconds':>12}{'share':>8}"]
+    def table(self, wall: float | None = None) -> str:
+        """Stages by time. The share is of ``wall`` (the run's wall time, s) if given, else of
+        the sum over stages; stages nest (``neighbours`` and part of ``ghosts`` are inside
+        ``sph_rates``), so the shares of a sum count those twice."""
+        total = (wall if wall else sum(self.seconds.values())) or 1.0
+        rows = [f"{'stage':<16}{'calls':>10}{'seconds':>12}"
+                f"{'of wall' if wall else 'of sum':>9}"]
         for k in sorted(self.seconds, key=self.seconds.get, reverse=True):
             rows.append(f"{k:<16}{self.calls[k]:>10}{self.seconds[k]:>12.4f}"
-                        f"{100 * self.seconds[k] / total:>7.1f}%")
+                        f"{100 * self.seconds[k] / total:>8.1f}%")
         return "\n".join(rows)
 
 
