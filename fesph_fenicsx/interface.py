@@ -682,23 +682,6 @@ def _max_displacement(x, x0):  # pragma: no cover
 
 
 @numba.njit(cache=True)
-def cell_centroids(x, cells, idx):  # pragma: no cover
-    """Centroids (k, 2) of the triangles ``cells[idx]`` and the largest centroid–vertex
-    distance among them (a point inside one of them is that close to its centroid)."""
-    cen = np.empty((idx.shape[0], 2))
-    size2 = 0.0
-    for k in range(idx.shape[0]):
-        c = idx[k]
-        for d in range(2):
-            cen[k, d] = (x[cells[c, 0], d] + x[cells[c, 1], d] + x[cells[c, 2], d]) / 3.0
-        for a in range(3):
-            dx = x[cells[c, a], 0] - cen[k, 0]
-            dy = x[cells[c, a], 1] - cen[k, 1]
-            size2 = max(size2, dx * dx + dy * dy)
-    return cen, np.sqrt(size2)
-
-
-@numba.njit(cache=True)
 def points_in_cells(pts, x, cells, pt, cell, tol=-1e-12):  # pragma: no cover
     """Whether each point lies in (or on) one of the triangles (node positions ``x``,
     vertices ``cells``) it is paired with in the candidate pairs (pt[k], cell[k])

@@ -615,11 +615,14 @@ class NeighbourSearch:
         # The old points' largest displacement now: a pair with a new point, left out now,
         # can close in by its new point's move since now (≤ d_max later) plus the old
         # point's, ≤ d_max(later) + d_max(now) from their references.
-        old_real = np.ascontiguousarray(x_real[:n0])
         stay_g = gmap >= 0
-        d_now = max(_max_row_distance(old_real, self._x_real0),
-                    _max_row_distance(np.ascontiguousarray(x_ghost[gmap[stay_g]]),
-                                      self._x_ghost0[stay_g]))
+        kg = gmap[stay_g]
+        d_now = float(np.sqrt(max(
+            _motion_bounds(np.ascontiguousarray(x_real[:n0]), self._x_real0, h_real[:n0],
+                           self._reach_real, self.support)[0],
+            _motion_bounds(np.ascontiguousarray(x_ghost[kg]), self._x_ghost0[stay_g],
+                           np.ascontiguousarray(h_ghost[kg]), self._reach_ghost[stay_g],
+                           self.support)[0])))
         mg_pos = np.full(ng, -1, dtype=np.int64)
         mg_pos[mg] = np.arange(mg.size)
         ti, tj = _translate_pairs_loop(self.pairs_i, self.pairs_j, n0, nmr0, ng0,
@@ -1080,15 +1083,6 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
         dmax2 = 2.0 * np.sqrt(max(d2r, d2g)) + d_ext
         return (dmax2 + support * max(hr_max, hg_max) > radius
                 or dmax2 > min(slack_r, slack_g))
-
-    @_nb.njit(cache=True)
-    def _max_row_distance(x, x0):  # pragma: no cover
-        """max |x − x0| over the rows (0 for none), m."""
-        d2 = 0.0
-        for i in range(x.shape[0]):
-            dx, dy = x[i, 0] - x0[i, 0], x[i, 1] - x0[i, 1]
-            d2 = max(d2, dx * dx + dy * dy)
-        return np.sqrt(d2)
 
     @_nb.njit(cache=True)
     def _motion_bounds(x, x0, h, reach, support):  # pragma: no cover

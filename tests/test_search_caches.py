@@ -18,7 +18,6 @@ from fesph_fenicsx.interface import (
     _inv_nu,
     _max_cell_h,
     any_point_within,
-    cell_centroids,
     contact_search_radius,
     find_contacts,
     points_in_active_cells,
@@ -174,7 +173,7 @@ def test_find_contacts_with_verlet_candidates_matches_tree_search(depth):
 
 
 # --------------------------------------------------------------------------------------------
-# cell_centroids, points_in_cells
+# points_in_cells, points_in_active_cells
 # --------------------------------------------------------------------------------------------
 
 
@@ -185,18 +184,6 @@ def random_triangles():
     x = np.ascontiguousarray(rng.uniform(0.0, 1.0, (40, 2)), dtype=np.float64)
     cells = np.ascontiguousarray(Delaunay(x).simplices, dtype=np.int64)
     return x, cells, rng
-
-
-def test_cell_centroids_and_size(random_triangles):
-    """cell_centroids: the vertex means and the largest centroid-vertex distance."""
-    x, cells, rng = random_triangles
-    for idx in (np.arange(cells.shape[0], dtype=np.int64),
-                np.sort(rng.choice(cells.shape[0], 10, replace=False)).astype(np.int64)):
-        cen, size = cell_centroids(x, cells, idx)
-        ref = x[cells[idx]].mean(axis=1)
-        np.testing.assert_allclose(cen, ref, rtol=0, atol=1e-15)
-        dist = np.linalg.norm(x[cells[idx]] - ref[:, None, :], axis=2)
-        assert size == pytest.approx(dist.max(), rel=1e-14)
 
 
 def test_points_in_cells_matches_points_in_triangles(random_triangles):
@@ -213,7 +200,8 @@ def test_points_in_cells_matches_points_in_triangles(random_triangles):
     np.testing.assert_array_equal(points_in_cells(pts, x, cells, pt, cell), ref)
 
     idx = np.arange(n_c, dtype=np.int64)
-    cen, size = cell_centroids(x, cells, idx)
+    cen = x[cells].mean(axis=1)
+    size = np.linalg.norm(x[cells] - cen[:, None, :], axis=2).max()
     pt, k = VerletPairs().pairs(pts, cen, size * (1.0 + 1e-9))
     np.testing.assert_array_equal(points_in_cells(pts, x, cells, pt, idx[k]), ref)
 
