@@ -608,8 +608,7 @@ class NeighbourSearch:
         if not np.isfinite(xe).all():  # the rebuild reports it
             self.mirror_real, self.mirror_ghost = old_mirrors
             return False
-        nx, ny = _grid_shape(xe, float(self.radius))[:2]
-        if nx * ny > 8 * xe.shape[0] + 64:  # a sparse cloud: the rebuild takes the tree
+        if not _grid_fits(xe, self.radius):  # a sparse cloud: the rebuild takes the tree
             self.mirror_real, self.mirror_ghost = old_mirrors
             return False
         # The old points' largest displacement now: a pair with a new point, left out now,
@@ -712,6 +711,15 @@ def _check_finite_points(xe: Array) -> None:
                                  f"position {xe[k].tolist()} m (an unstable run?)")
 
 
+def _grid_fits(xe: Array, radius: float) -> bool:
+    """Whether a cell grid of side ``radius`` over the points is dense enough to use (at
+    most 8 cells per point: not a sparse cloud with a far-flung particle). Numba only."""
+    if xe.shape[0] == 0:
+        return False
+    nx, ny = _grid_shape(xe, float(radius))[:2]
+    return nx * ny <= 8 * xe.shape[0] + 64
+
+
 def _candidate_pairs(xe: Array, reach: Array, n: int, radius: float
                      ) -> tuple[IntArray, IntArray]:
     """The neighbour list's pairs: (i, j), i < j, i < n, |xᵢ − xⱼ| < (reachᵢ + reachⱼ)/2,
@@ -720,11 +728,9 @@ def _candidate_pairs(xe: Array, reach: Array, n: int, radius: float
     NumPy backend: a k-d tree's pairs within ``radius``, filtered and sorted."""
     xe = np.ascontiguousarray(xe, dtype=np.float64)
     _check_finite_points(xe)
-    if HAVE_NUMBA and radius > 0.0 and xe.shape[0]:
-        nx, ny = _grid_shape(xe, float(radius))[:2]
-        if nx * ny <= 8 * xe.shape[0] + 64:  # not a sparse cloud (a far-flung particle)
-            return _grid_real_pairs_loop(xe, np.ascontiguousarray(reach, dtype=np.float64),
-                                         int(n), float(radius), _NO_MASK)
+    if HAVE_NUMBA and radius > 0.0 and _grid_fits(xe, radius):
+        return _grid_real_pairs_loop(xe, np.ascontiguousarray(reach, dtype=np.float64),
+                                     int(n), float(radius), _NO_MASK)
     if xe.shape[0] > 1 and radius > 0.0:
         # An unbalanced, uncompacted tree builds and queries ~1.7x faster here (3 600
         # points, 1.4e5 pairs: 8.3 -> 4.9 ms); the pairs are the same, sorted after.
@@ -875,6 +881,9 @@ def _pair_sums_numpy(i: IntArray, j: IntArray, n: int, dx: Array, hij: Array, ka
 
 
 _NO_MASK = np.zeros(0, dtype=np.bool_)
+#: The ghost arguments of ``_extend_loop`` without ghosts: x, v, h, m, ρ, c, s, p, q.
+_NO_GHOST_FIELDS = ((np.zeros((0, 2)),) * 2 + (np.zeros(0),) * 4 + (np.zeros((0, 3, 3)),)
+                    + (np.zeros(0),) * 2)
 
 try:  # Numba is optional: the NumPy backend gives the same numbers.
     import numba as _nb
@@ -1553,8 +1562,7 @@ def compute_rates(particles: ParticleSet, mode: GeometryMode,
     # extended arrays
     t1 = time.perf_counter()
     if opt.backend == "numba" and HAVE_NUMBA:
-        gf = ((np.zeros((0, 2)),) * 2 + (np.zeros(0),) * 4 + (np.zeros((0, 3, 3)),)
-              + (np.zeros(0),) * 2) if g is None else (
+        gf = _NO_GHOST_FIELDS if g is None else (
             xg, _f64c(g.v), hg, _f64c(g.m), _f64c(g.rho), _f64c(g.c), _f64c(g.sdev),
             _f64c(g.p), _f64c(g.q))
         xe, ve, he, Ve, rhoe, ce, se, mpe, sig = _extend_loop(

@@ -429,8 +429,7 @@ def test_extended_arrays_compiled_equal_numpy(mode):
         if mode == "axisymmetric":
             assert search.mirror_real.size and (g is None or search.mirror_ghost.size)
         ref = sph._extended_numpy(sub, g, search, mode, opt.r_min_factor)
-        gf = ((np.zeros((0, 2)),) * 2 + (np.zeros(0),) * 4 + (np.zeros((0, 3, 3)),)
-              + (np.zeros(0),) * 2) if g is None else tuple(
+        gf = sph._NO_GHOST_FIELDS if g is None else tuple(
             np.ascontiguousarray(a, dtype=np.float64)
             for a in (g.x, g.v, g.h, g.m, g.rho, g.c, g.sdev, g.p, g.q))
         got = sph._extend_loop(sub.x, sub.v, sub.h, sub.m, sub.rho, sub.c, sub.sdev, sub.p,
