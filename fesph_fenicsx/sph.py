@@ -39,12 +39,13 @@ particle; the rest is NumPy bookkeeping (the candidate distance filter ≈ 0.6 �
 backend spends ≈ 3-4 µs per particle in ``np.bincount`` scatter-adds. Numba is therefore the
 default backend (≈ 3.5× faster; 1-3 µs per particle at 10 000, under the 5 µs target); the
 NumPy backend is kept as the readable reference and is tested to agree to round-off. A list
-rebuild adds the build column on the steps that need it (with skin 0.1, R = 2.2 max h, a
-rebuild is needed once some particle has moved 0.1 max h).
+rebuild adds the build column on the steps that need it (with skin 0.1 a rebuild is needed
+once some particle has moved 0.1 max h).
 """
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Literal
@@ -89,8 +90,8 @@ class SPHOptions:
         alpha: Monaghan linear viscosity coefficient α, 1 (§2.3 [choice] 1).
         beta: Monaghan quadratic viscosity coefficient β, 1 (§2.3 [choice] 2).
         eps_visc: regulariser of μᵢⱼ, the 0.01 in |xᵢⱼ|² + 0.01 h̄², 1.
-        skin: Verlet skin as a fraction of the largest support radius, 1. The candidate list
-            radius is R = κ·max(h)·(1 + skin).
+        skin: Verlet skin as a fraction of the largest support radius, 1: each point's
+            candidates reach κ h + skin·κ·max(h) (see :class:`NeighbourSearch`).
         support: kernel support factor κ (support radius = κh), 1. The cubic B-spline has
             support 2h; κ ≠ 2 rescales it, W(r; κh/2).
         cond_tol: A is replaced by the identity (uncorrected sum) when
@@ -431,9 +432,13 @@ class NeighbourSearch:
     """Verlet-skin candidate pairs over the extended point set (real + mirrors + ghosts).
 
     Extended indexing: [0, n) real particles, then mirrors of real particles, then ghosts,
-    then mirrors of ghosts. At a build, with R = κ·max(h)·(1 + skin), the candidates are
-    the pairs i < j within R with a real side (real points come first, so i < n). Mirrors
-    (axisymmetric) are made for every real or ghost point with r < R at build time.
+    then mirrors of ghosts. At a build, with R = κ·max(h)·(1 + skin + headroom), the
+    candidates are the pairs i < j within R with a real side (real points come first, so
+    i < n). Mirrors (axisymmetric) are made for every real or ghost point with r < R at
+    build time. The headroom (default 0.25) is for points that come later with a larger h
+    (ghosts of coarser FE cells): up to (1 + headroom)·max h they extend the list instead of
+    rebuilding it; it costs only the mirrors of points within R of the axis (the pairs are
+    chosen by reach, below, and the cell grid's side by the reaches too).
 
     Of those it keeps the pairs within (ρᵢ + ρⱼ)/2, each point's reach ρ = κ h + skin·κ·max h
     (R alone, set by the largest h, would keep several times the pairs needed where h
@@ -443,23 +448,25 @@ class NeighbourSearch:
     that now needs a mirror (r < κ max h) had one.
     It is rebuilt when that fails or when the mode changes, or the particles other than by
     an append; particles appended and ghosts that change (a conversion in the coupled
-    method) are followed without a rebuild (:meth:`_extend`, then 2·d_max + d_ext in the
-    tests above until the next build, d_ext the largest d_max at an extension). The
-    candidates come from a cell grid of side R (compiled) or a k-d tree (without Numba, and
-    for sparse clouds).
+    method) are followed without a rebuild (:meth:`_extend`; the same tests hold after it).
+    The candidates come from a cell grid (compiled; its side is half the largest reach) or a
+    k-d tree (without Numba, and for sparse clouds).
 
     Attributes:
         n_builds: number of builds. n_extends: number of extensions. n_calls: number of
         :meth:`update` calls. t_build: time spent in builds and extensions, s.
     """
 
-    def __init__(self, support: float = 2.0, skin: float = 0.1):
+    def __init__(self, support: float = 2.0, skin: float = 0.1, headroom: float = 0.25):
         if not support > 0.0:
             raise ValueError(f"NeighbourSearch: 'support' must be > 0, got {support!r}")
         if not skin >= 0.0:
             raise ValueError(f"NeighbourSearch: 'skin' must be >= 0, got {skin!r}")
+        if not headroom >= 0.0:
+            raise ValueError(f"NeighbourSearch: 'headroom' must be >= 0, got {headroom!r}")
         self.support = float(support)
         self.skin = float(skin)
+        self.headroom = float(headroom)
         self.n_builds = 0
         self.n_calls = 0
         self.t_build = 0.0
@@ -474,7 +481,6 @@ class NeighbourSearch:
         self._reach_real = np.zeros(0)
         self._reach_ghost = np.zeros(0)
         self._margin = 0.0  # skin κ h_max of the build, m
-        self._d_ext = 0.0  # largest d_max at an extension since the build, m (see _extend)
         self._real_ids: IntArray | None = None
         self._ghost_ids: IntArray | None = None
         self.n_extends = 0
@@ -490,8 +496,7 @@ class NeighbourSearch:
         if HAVE_NUMBA:
             return bool(_needs_build_loop(x_real, self._x_real0, h_real, self._reach_real,
                                           x_ghost, self._x_ghost0, h_ghost, self._reach_ghost,
-                                          float(self.support), float(self.radius),
-                                          float(self._d_ext)))
+                                          float(self.support), float(self.radius)))
         d2 = 0.0
         if x_real.shape[0]:
             d = x_real - self._x_real0
@@ -503,7 +508,7 @@ class NeighbourSearch:
         # Each point's own slack (see update): a pair that is now within κ h_ij was kept.
         slack = min(float((self._reach_real - self.support * h_real).min(initial=np.inf)),
                     float((self._reach_ghost - self.support * h_ghost).min(initial=np.inf)))
-        dmax2 = 2.0 * np.sqrt(d2) + self._d_ext
+        dmax2 = 2.0 * np.sqrt(d2)
         return dmax2 + self.support * hmax > self.radius or dmax2 > slack
 
     def update(self, x_real: Array, h_real: Array, mode: GeometryMode,
@@ -533,7 +538,7 @@ class NeighbourSearch:
                 return True
             t0 = time.perf_counter()
         hmax = max(float(h_real.max(initial=0.0)), float(h_ghost.max(initial=0.0)))
-        self.radius = self.support * hmax * (1.0 + self.skin)
+        self.radius = self.support * hmax * (1.0 + self.skin + self.headroom)
         if mode == "axisymmetric":
             self.mirror_real = np.flatnonzero(x_real[:, 0] < self.radius)
             self.mirror_ghost = np.flatnonzero(x_ghost[:, 0] < self.radius)
@@ -556,7 +561,6 @@ class NeighbourSearch:
         self._x_real0 = x_real.copy()
         self._x_ghost0 = x_ghost.copy()
         self._key = key
-        self._d_ext = 0.0
         self._real_ids = None if real_ids is None else np.array(real_ids)
         self._ghost_ids = gid
         self.n_builds += 1
@@ -569,9 +573,11 @@ class NeighbourSearch:
         Mirrors are kept and made for the new points with r < R; old pairs are re-indexed
         in order, the pairs with a new point (its reach ρ = κ h + the build's margin) come
         from the cell grid, and the two sorted lists are merged. New points' reference
-        positions are their present ones; an old point had moved up to d_ext (the d_max of
-        now) when a new point was placed, so the reuse test takes 2 d_max + d_ext until the
-        next build. Returns False (rebuild instead) when that does not apply."""
+        positions are their present ones. An old point has moved up to d_now (the d_max of
+        now) from its reference, so a pair with a new point can later close in by
+        2 d_max + d_now: its pairs are taken within (ρᵢ + ρⱼ)/2 + d_now, and the reuse test
+        2 d_max ≤ ρ − κ h then covers them as it covers the pairs of the build. Returns False
+        (rebuild instead) when that does not apply."""
         n0, ng0 = self._x_real0.shape[0], self._x_ghost0.shape[0]
         n, ng = x_real.shape[0], x_ghost.shape[0]
         if (not HAVE_NUMBA or self._key is None or self._key[0] != mode or real_ids is None
@@ -608,43 +614,42 @@ class NeighbourSearch:
         if not np.isfinite(xe).all():  # the rebuild reports it
             self.mirror_real, self.mirror_ghost = old_mirrors
             return False
-        if not _grid_fits(xe, self.radius):  # a sparse cloud: the rebuild takes the tree
-            self.mirror_real, self.mirror_ghost = old_mirrors
-            return False
-        # The old points' largest displacement now: a pair with a new point, left out now,
-        # can close in by its new point's move since now (≤ d_max later) plus the old
-        # point's, ≤ d_max(later) + d_max(now) from their references.
-        stay_g = gmap >= 0
-        kg = gmap[stay_g]
-        d_now = float(np.sqrt(max(
-            _motion_bounds(np.ascontiguousarray(x_real[:n0]), self._x_real0, h_real[:n0],
-                           self._reach_real, self.support)[0],
-            _motion_bounds(np.ascontiguousarray(x_ghost[kg]), self._x_ghost0[stay_g],
-                           np.ascontiguousarray(h_ghost[kg]), self._reach_ghost[stay_g],
-                           self.support)[0])))
-        mg_pos = np.full(ng, -1, dtype=np.int64)
-        mg_pos[mg] = np.arange(mg.size)
-        ti, tj = _translate_pairs_loop(self.pairs_i, self.pairs_j, n0, nmr0, ng0,
-                                       np.ascontiguousarray(mg0, dtype=np.int64), n,
-                                       mr.shape[0], ng, gmap, mg_pos)
         # reference positions and reaches: the old points keep theirs
         stay = gmap >= 0
         x0g = x_ghost.copy()
         reach_g = self.support * h_ghost + margin
         x0g[gmap[stay]] = self._x_ghost0[stay]
         reach_g[gmap[stay]] = self._reach_ghost[stay]
+        reach_r = np.concatenate([self._reach_real, self.support * h_real[n0:] + margin])
+        reach = np.ascontiguousarray(self.extended(reach_r, reach_g, "scalar"),
+                                     dtype=np.float64)
+        side = _grid_side(reach)
+        if not _grid_fits(xe, side):  # a sparse cloud: the rebuild takes the tree
+            self.mirror_real, self.mirror_ghost = old_mirrors
+            return False
+        # The old points' largest displacement now: a pair with a new point, left out now,
+        # can close in by its new point's move since now (≤ d_max later) plus the old
+        # point's, ≤ d_max(later) + d_now; the new pairs are taken d_now wider.
+        kg = gmap[stay]
+        d_now = float(np.sqrt(max(
+            _motion_bounds(np.ascontiguousarray(x_real[:n0]), self._x_real0, h_real[:n0],
+                           self._reach_real, self.support)[0],
+            _motion_bounds(np.ascontiguousarray(x_ghost[kg]), self._x_ghost0[stay],
+                           np.ascontiguousarray(h_ghost[kg]), self._reach_ghost[stay],
+                           self.support)[0])))
+        mg_pos = np.full(ng, -1, dtype=np.int64)
+        mg_pos[mg] = np.arange(mg.size)
+        ti, tj = _translate_pairs_loop(self.pairs_i, self.pairs_j, n0, nmr0, ng0,
+                                       np.ascontiguousarray(mg0, dtype=np.int64), n,
+                                       mr.shape[0], ng, gmap, mg_pos)
         self._x_real0 = np.concatenate([self._x_real0, x_real[n0:]])
-        self._reach_real = np.concatenate([self._reach_real,
-                                           self.support * h_real[n0:] + margin])
+        self._reach_real = reach_r
         self._x_ghost0, self._reach_ghost = x0g, reach_g
         new_real = np.zeros(n, dtype=bool)
         new_real[n0:] = True
         new_e = np.ascontiguousarray(self.extended(new_real, came, "scalar"))
-        reach = np.ascontiguousarray(self.extended(self._reach_real, self._reach_ghost,
-                                                   "scalar"), dtype=np.float64)
-        ni, nj = _grid_real_pairs_loop(xe, reach, n, float(self.radius), new_e)
+        ni, nj = _grid_pairs_loop(xe, reach, n, side, new_e, d_now)
         self.pairs_i, self.pairs_j = _merge_pairs_loop(ti, tj, ni, nj)
-        self._d_ext = max(self._d_ext, d_now)
         return True
 
     def extended(self, a_real: np.ndarray, a_ghost: np.ndarray,
@@ -711,12 +716,18 @@ def _check_finite_points(xe: Array) -> None:
                                  f"position {xe[k].tolist()} m (an unstable run?)")
 
 
-def _grid_fits(xe: Array, radius: float) -> bool:
-    """Whether a cell grid of side ``radius`` over the points is dense enough to use (at
-    most 8 cells per point: not a sparse cloud with a far-flung particle). Numba only."""
-    if xe.shape[0] == 0:
+def _grid_side(reach: Array) -> float:
+    """The cell side of the candidate grid: half the largest reach (a point of the largest
+    reach scans 5 x 5 cells, one of half of it or less 3 x 3)."""
+    return 0.5 * float(reach.max(initial=0.0))
+
+
+def _grid_fits(xe: Array, side: float) -> bool:
+    """Whether a cell grid of ``side`` over the points is dense enough to use (at most 8
+    cells per point: not a sparse cloud with a far-flung particle). Numba only."""
+    if xe.shape[0] == 0 or not side > 0.0:
         return False
-    nx, ny = _grid_shape(xe, float(radius))[:2]
+    nx, ny = _grid_shape(xe, float(side))[:2]
     return nx * ny <= 8 * xe.shape[0] + 64
 
 
@@ -728,9 +739,10 @@ def _candidate_pairs(xe: Array, reach: Array, n: int, radius: float
     NumPy backend: a k-d tree's pairs within ``radius``, filtered and sorted."""
     xe = np.ascontiguousarray(xe, dtype=np.float64)
     _check_finite_points(xe)
-    if HAVE_NUMBA and radius > 0.0 and _grid_fits(xe, radius):
-        return _grid_real_pairs_loop(xe, np.ascontiguousarray(reach, dtype=np.float64),
-                                     int(n), float(radius), _NO_MASK)
+    reach = np.ascontiguousarray(reach, dtype=np.float64)
+    side = _grid_side(reach)
+    if HAVE_NUMBA and radius > 0.0 and _grid_fits(xe, side):
+        return _grid_pairs_loop(xe, reach, int(n), side, _NO_MASK, 0.0)
     if xe.shape[0] > 1 and radius > 0.0:
         # An unbalanced, uncompacted tree builds and queries ~1.7x faster here (3 600
         # points, 1.4e5 pairs: 8.3 -> 4.9 ms); the pairs are the same, sorted after.
@@ -1085,11 +1097,11 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
 
     @_nb.njit(cache=True)
     def _needs_build_loop(xr, xr0, hr, reach_r, xg, xg0, hg, reach_g, support,
-                          radius, d_ext):  # pragma: no cover
+                          radius):  # pragma: no cover
         """NeighbourSearch._needs_build past the key check, in one pass."""
         d2r, hr_max, slack_r = _motion_bounds(xr, xr0, hr, reach_r, support)
         d2g, hg_max, slack_g = _motion_bounds(xg, xg0, hg, reach_g, support)
-        dmax2 = 2.0 * np.sqrt(max(d2r, d2g)) + d_ext
+        dmax2 = 2.0 * np.sqrt(max(d2r, d2g))
         return (dmax2 + support * max(hr_max, hg_max) > radius
                 or dmax2 > min(slack_r, slack_g))
 
@@ -1105,81 +1117,118 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
         return d2, hmax, slack
 
     @_nb.njit(cache=True)
-    def _grid_shape(x, R):  # pragma: no cover
-        """Columns and rows of a grid of square cells of side R over the points."""
+    def _grid_shape(x, side):  # pragma: no cover
+        """Columns and rows of a grid of square cells of ``side`` over the points (and the
+        origin and the side, inflated by 1e-12 so a pair closer than c·side is never more
+        than c cells apart)."""
         x0, y0, x1, y1 = x[0, 0], x[0, 1], x[0, 0], x[0, 1]
         for k in range(x.shape[0]):
             x0, y0 = min(x0, x[k, 0]), min(y0, x[k, 1])
             x1, y1 = max(x1, x[k, 0]), max(y1, x[k, 1])
-        side = R * (1.0 + 1e-12)  # a pair closer than R is never two cells apart
+        side = side * (1.0 + 1e-12)
         return int((x1 - x0) / side) + 1, int((y1 - y0) / side) + 1, x0, y0, side
 
     @_nb.njit(cache=True)
-    def _grid_real_pairs_loop(x, reach, n, R, new):  # pragma: no cover
-        """Pairs (i, j), i < j, i < n, |xᵢ − xⱼ| < (reachᵢ + reachⱼ)/2 ≤ R, sorted by
-        (i, j): the points binned (a counting sort) in square cells of side R, each real
-        point paired with the later points of its 3 × 3 cells (insertion-sorted). With a
-        mask ``new`` (one flag per point), only the pairs with a new point."""
+    def _grid_pairs_loop(x, reach, n, side, new, extra):  # pragma: no cover
+        """Pairs (i, j), i < j, i < n, |xᵢ − xⱼ| < (reachᵢ + reachⱼ)/2, sorted by (i, j).
+
+        The points are binned (a counting sort) in square cells of ``side``; each real
+        point i looks for its partners j > i within (reachᵢ + the largest reach)/2, i.e.
+        ⌈that/side⌉ cells around its own, and keeps them insertion-sorted. With a mask
+        ``new`` (one flag per point) only the pairs with a new point are made, from the new
+        points (real or not), within (reachᵢ + reachⱼ)/2 + ``extra``, and sorted after: a
+        counting sort by i, then each i's j."""
         some = new.shape[0] > 0
         N = x.shape[0]
         if N == 0 or n == 0:
             return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-        nx, ny, x0, y0, side = _grid_shape(x, R)
-        nyp = ny + 2  # a frame of empty cells: no bounds checks for the neighbours
-        cell = np.empty(N, dtype=np.int64)
-        start = np.zeros((nx + 2) * nyp + 1, dtype=np.int64)
+        nx, ny, x0, y0, side = _grid_shape(x, side)
+        cx = np.empty(N, dtype=np.int64)
+        cy = np.empty(N, dtype=np.int64)
+        start = np.zeros(nx * ny + 1, dtype=np.int64)
+        rmax = 0.0
         for k in range(N):
-            c = (int((x[k, 0] - x0) / side) + 1) * nyp + int((x[k, 1] - y0) / side) + 1
-            cell[k] = c
-            start[c + 1] += 1
-        for c in range(start.shape[0] - 1):
+            cx[k] = int((x[k, 0] - x0) / side)
+            cy[k] = int((x[k, 1] - y0) / side)
+            start[cx[k] * ny + cy[k] + 1] += 1
+            rmax = max(rmax, reach[k])
+        for c in range(nx * ny):
             start[c + 1] += start[c]
-        fill = start.copy()
+        fill = start[:-1].copy()
         members = np.empty(N, dtype=np.int64)
         for k in range(N):  # in index order: each cell's members are sorted
-            members[fill[cell[k]]] = k
-            fill[cell[k]] += 1
-        count = np.zeros(n, dtype=np.int64)
+            c = cx[k] * ny + cy[k]
+            members[fill[c]] = k
+            fill[c] += 1
+        pi = np.empty(16 * n + 16, dtype=np.int64)
+        pj = np.empty(16 * n + 16, dtype=np.int64)
         buf = np.empty(256, dtype=np.int64)
-        out_j = np.empty(16 * n + 16, dtype=np.int64)
         total = 0
-        for i in range(n):
+        for k in range(N if some else n):
+            if some and not new[k]:
+                continue
+            rk = reach[k]
+            w = math.ceil((0.5 * (rk + rmax) + extra) / side)
             m = 0
-            xi, yi, ri = x[i, 0], x[i, 1], reach[i]
-            for dc in range(9):
-                c = cell[i] + (dc // 3 - 1) * nyp + (dc % 3 - 1)
-                for q in range(start[c], start[c + 1]):
-                    j = members[q]
-                    if j <= i or (some and not (new[i] or new[j])):
-                        continue
-                    d0, d1 = xi - x[j, 0], yi - x[j, 1]
-                    lim = 0.5 * (ri + reach[j])
-                    if d0 * d0 + d1 * d1 < lim * lim:
-                        if m == buf.shape[0]:
-                            nb = np.empty(2 * m, dtype=np.int64)
-                            nb[:m] = buf[:m]
-                            buf = nb
-                        # insertion into the sorted buffer
-                        p = m
-                        while p > 0 and buf[p - 1] > j:
-                            buf[p] = buf[p - 1]
-                            p -= 1
-                        buf[p] = j
-                        m += 1
-            if total + m > out_j.shape[0]:
-                grown = np.empty(2 * (total + m), dtype=np.int64)
-                grown[:total] = out_j[:total]
-                out_j = grown
-            out_j[total:total + m] = buf[:m]
+            for gx in range(max(cx[k] - w, 0), min(cx[k] + w + 1, nx)):
+                for gy in range(max(cy[k] - w, 0), min(cy[k] + w + 1, ny)):
+                    c = gx * ny + gy
+                    for s in range(start[c], start[c + 1]):
+                        q = members[s]
+                        if some:
+                            if q == k or (new[q] and q < k) or (q >= n and k >= n):
+                                continue  # itself, found from q, or no real side
+                        elif q <= k:
+                            continue
+                        d0, d1 = x[k, 0] - x[q, 0], x[k, 1] - x[q, 1]
+                        lim = 0.5 * (rk + reach[q]) + extra
+                        if d0 * d0 + d1 * d1 < lim * lim:
+                            if m == buf.shape[0]:
+                                nb = np.empty(2 * m, dtype=np.int64)
+                                nb[:m] = buf[:m]
+                                buf = nb
+                            p = m  # insertion into the sorted buffer
+                            while p > 0 and buf[p - 1] > q:
+                                buf[p] = buf[p - 1]
+                                p -= 1
+                            buf[p] = q
+                            m += 1
+            if total + m > pi.shape[0]:
+                gi = np.empty(2 * (total + m), dtype=np.int64)
+                gj = np.empty(2 * (total + m), dtype=np.int64)
+                gi[:total] = pi[:total]
+                gj[:total] = pj[:total]
+                pi, pj = gi, gj
+            for a in range(m):
+                q = buf[a]
+                pi[total + a] = min(k, q)
+                pj[total + a] = max(k, q)
             total += m
-            count[i] = m
-        pi = np.empty(total, dtype=np.int64)
-        k = 0
+        if not some:
+            return pi[:total].copy(), pj[:total].copy()
+        # the new points' pairs: a counting sort by i, then each row's j by insertion
+        row = np.zeros(n + 1, dtype=np.int64)
+        for p in range(total):
+            row[pi[p] + 1] += 1
         for i in range(n):
-            for _ in range(count[i]):
-                pi[k] = i
-                k += 1
-        return pi, out_j[:total].copy()
+            row[i + 1] += row[i]
+        at = row[:-1].copy()
+        oi = np.empty(total, dtype=np.int64)
+        oj = np.empty(total, dtype=np.int64)
+        for p in range(total):
+            i = pi[p]
+            oi[at[i]] = i
+            oj[at[i]] = pj[p]
+            at[i] += 1
+        for i in range(n):
+            for a in range(row[i] + 1, row[i + 1]):
+                j = oj[a]
+                b = a
+                while b > row[i] and oj[b - 1] > j:
+                    oj[b] = oj[b - 1]
+                    b -= 1
+                oj[b] = j
+        return oi, oj
 
     @_nb.njit(cache=True)
     def _translate_pairs_loop(pi, pj, n0, nmr0, ng0, mirror_ghost0, n1, nmr1, ng1, gmap,

@@ -171,6 +171,34 @@ def test_grid_candidate_pairs_equal_the_tree_pairs(layout):
     assert layout == "one_point" or got[0].size > N
 
 
+@pytest.mark.skipif(not sph.HAVE_NUMBA, reason="the cell grid is compiled")
+@pytest.mark.parametrize("extra", [0.0, 0.05])
+def test_grid_pairs_with_graded_reach_and_a_mask_equal_brute_force(extra):
+    """Reaches that vary fourfold across the cloud (a graded mesh's ghosts beside fine
+    particles): the full list and the pairs of a few new points (within the mean reach +
+    ``extra``) equal brute force, pair for pair and in (i, j) order, for any grid side."""
+    rng = np.random.default_rng(5)
+    N, n = 700, 450
+    x = rng.uniform(0.0, 3.0, (N, 2))
+    reach = 0.1 + 0.3 * x[:, 0] / 3.0 + rng.uniform(0.0, 0.02, N)  # 0.1 .. 0.42
+    new = np.zeros(N, dtype=bool)
+    new[rng.choice(N, 25, replace=False)] = True
+    d = np.linalg.norm(x[:, None, :] - x[None, :, :], axis=2)
+    lim = 0.5 * (reach[:, None] + reach[None, :])
+    i_all, j_all = np.nonzero(np.triu(d < lim, k=1) & (np.arange(N) < n)[:, None])
+    near = np.triu(d < lim + extra, k=1) & (np.arange(N) < n)[:, None]
+    i_new, j_new = np.nonzero(near & (new[:, None] | new[None, :]))
+    for side in (reach.max(), 0.5 * reach.max(), 0.1):
+        if extra == 0.0:
+            got = sph._grid_pairs_loop(x, reach, n, float(side), sph._NO_MASK, 0.0)
+            np.testing.assert_array_equal(got[0], i_all)
+            np.testing.assert_array_equal(got[1], j_all)
+        got = sph._grid_pairs_loop(x, reach, n, float(side), new, extra)
+        np.testing.assert_array_equal(got[0], i_new)
+        np.testing.assert_array_equal(got[1], j_new)
+    assert i_all.size > 5 * N and 0 < i_new.size < i_all.size
+
+
 @pytest.mark.parametrize("with_ghosts", [False, True])
 def test_neighbours_match_brute_force_and_verlet_reuse(mode, with_ghosts):
     rng = np.random.default_rng(2)
@@ -192,8 +220,8 @@ def test_neighbours_match_brute_force_and_verlet_reuse(mode, with_ghosts):
 
     assert search.update(x, h, mode, xg, hg)
     check()
-    # Move everything by less than what the skin covers: 2 d_max + κ h_max <= R.
-    d_ok = 0.45 * (search.radius - 2.0 * max(h.max(), hg.max(initial=0.0)))
+    # Move everything by less than what the skin covers: 2 d_max <= skin κ h_max.
+    d_ok = 0.45 * search.skin * 2.0 * max(h.max(), hg.max(initial=0.0))
     step = rng.standard_normal(x.shape)
     step *= d_ok / np.linalg.norm(step, axis=1, keepdims=True).max()
     x = x + step
@@ -205,8 +233,8 @@ def test_neighbours_match_brute_force_and_verlet_reuse(mode, with_ghosts):
     x[0] += [0.0, 0.6 * search.radius]
     assert search.update(x, h, mode, xg, hg)
     check()
-    # Growing h past the list radius also forces a rebuild.
-    h = h * 1.3  # κ·max(h) now exceeds R = κ·max(h₀)(1 + 0.2)
+    # Growing h past the points' reaches also forces a rebuild.
+    h = h * 1.3  # κ h now exceeds ρ = κ h₀ + 0.2 κ max(h₀) for most points
     assert search.update(x, h, mode, xg, hg)
     check()
     assert search.n_builds == 3
