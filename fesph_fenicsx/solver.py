@@ -252,10 +252,13 @@ class Simulation:
         self.eroded_mass = 0.0
         self.eroded_momentum = np.zeros(2)
         self._pending_error: str | None = None
-        # Particles are replicated on every rank (a halo exchange comes later).
+        # Particles are replicated on every rank (a halo exchange comes later); the SPH
+        # pair sums are split over the ranks (NeighbourSearch with the comm).
         self.particles = ParticleSet()
-        self.search = NeighbourSearch(support=settings.sph.support, skin=settings.sph.skin)
-        self.search_plain = NeighbourSearch(support=settings.sph.support, skin=settings.sph.skin)
+        self.search = NeighbourSearch(support=settings.sph.support, skin=settings.sph.skin,
+                                      comm=self.comm)
+        self.search_plain = NeighbourSearch(support=settings.sph.support,
+                                            skin=settings.sph.skin, comm=self.comm)
         self.a_particles = np.zeros((0, 2))
         self._ppar: PointParameters | None = None
         if settings.method == "sph":

@@ -457,7 +457,8 @@ class NeighbourSearch:
         :meth:`update` calls. t_build: time spent in builds and extensions, s.
     """
 
-    def __init__(self, support: float = 2.0, skin: float = 0.1, headroom: float = 0.25):
+    def __init__(self, support: float = 2.0, skin: float = 0.1, headroom: float = 0.25,
+                 comm=None):
         if not support > 0.0:
             raise ValueError(f"NeighbourSearch: 'support' must be > 0, got {support!r}")
         if not skin >= 0.0:
@@ -467,6 +468,11 @@ class NeighbourSearch:
         self.support = float(support)
         self.skin = float(skin)
         self.headroom = float(headroom)
+        # The pairs of real particle i are this rank's if i % size == rank (particles are
+        # replicated; the sums over the pairs are added over the ranks, see reduce_sums).
+        self.comm = comm if comm is not None and comm.size > 1 else None
+        self._rank, self._size = ((self.comm.rank, self.comm.size) if self.comm is not None
+                                  else (0, 1))
         self.n_builds = 0
         self.n_calls = 0
         self.t_build = 0.0
@@ -557,7 +563,8 @@ class NeighbourSearch:
         self._reach_real = self.support * h_real + margin
         self._reach_ghost = self.support * h_ghost + margin
         reach = self.extended(self._reach_real, self._reach_ghost, "scalar")
-        self.pairs_i, self.pairs_j = _candidate_pairs(xe, reach, n, self.radius)
+        self.pairs_i, self.pairs_j = _candidate_pairs(xe, reach, n, self.radius,
+                                                      self._rank, self._size)
         self._x_real0 = x_real.copy()
         self._x_ghost0 = x_ghost.copy()
         self._key = key
@@ -648,9 +655,27 @@ class NeighbourSearch:
         new_real = np.zeros(n, dtype=bool)
         new_real[n0:] = True
         new_e = np.ascontiguousarray(self.extended(new_real, came, "scalar"))
-        ni, nj = _grid_pairs_loop(xe, reach, n, side, new_e, d_now)
+        ni, nj = _grid_pairs_loop(xe, reach, n, side, new_e, d_now, self._rank, self._size)
         self.pairs_i, self.pairs_j = _merge_pairs_loop(ti, tj, ni, nj)
         return True
+
+    def reduce_sums(self, arrays: list[Array]) -> list[Array]:
+        """Collective with a ``comm`` of several ranks (else the arrays as they are): each
+        array of per-point sums over this rank's pairs, summed over the ranks in rank order
+        on every rank, so that the replicated particles get the same bits everywhere."""
+        if self.comm is None:
+            return arrays
+        flat = np.concatenate([np.asarray(a, dtype=np.float64).ravel() for a in arrays])
+        parts = np.empty((self._size, flat.size))
+        self.comm.Allgather(flat, parts)
+        total = parts[0].copy()
+        for r in range(1, self._size):
+            total += parts[r]
+        out, k = [], 0
+        for a in arrays:
+            out.append(total[k:k + a.size].reshape(a.shape))
+            k += a.size
+        return out
 
     def extended(self, a_real: np.ndarray, a_ghost: np.ndarray,
                  mirror: Literal["position", "vector", "tensor", "scalar"] = "position"
@@ -731,18 +756,19 @@ def _grid_fits(xe: Array, side: float) -> bool:
     return nx * ny <= 8 * xe.shape[0] + 64
 
 
-def _candidate_pairs(xe: Array, reach: Array, n: int, radius: float
-                     ) -> tuple[IntArray, IntArray]:
+def _candidate_pairs(xe: Array, reach: Array, n: int, radius: float, rank: int = 0,
+                     size: int = 1) -> tuple[IntArray, IntArray]:
     """The neighbour list's pairs: (i, j), i < j, i < n, |xᵢ − xⱼ| < (reachᵢ + reachⱼ)/2,
-    sorted by (i, j). Compiled: a cell grid of side ``radius`` (≥ every mean reach),
-    ~4x faster than the k-d tree below and without the pairs of two ghosts or mirrors;
-    NumPy backend: a k-d tree's pairs within ``radius``, filtered and sorted."""
+    sorted by (i, j); of those, the ones with i % size == rank. Compiled: a cell grid
+    (:func:`_grid_pairs_loop`), faster than the k-d tree below and without the pairs of two
+    ghosts or mirrors; NumPy backend and sparse clouds: a k-d tree's pairs within
+    ``radius``, filtered and sorted."""
     xe = np.ascontiguousarray(xe, dtype=np.float64)
     _check_finite_points(xe)
     reach = np.ascontiguousarray(reach, dtype=np.float64)
     side = _grid_side(reach)
     if HAVE_NUMBA and radius > 0.0 and _grid_fits(xe, side):
-        return _grid_pairs_loop(xe, reach, int(n), side, _NO_MASK, 0.0)
+        return _grid_pairs_loop(xe, reach, int(n), side, _NO_MASK, 0.0, int(rank), int(size))
     if xe.shape[0] > 1 and radius > 0.0:
         # An unbalanced, uncompacted tree builds and queries ~1.7x faster here (3 600
         # points, 1.4e5 pairs: 8.3 -> 4.9 ms); the pairs are the same, sorted after.
@@ -750,7 +776,11 @@ def _candidate_pairs(xe: Array, reach: Array, n: int, radius: float
         pairs = tree.query_pairs(radius, output_type="ndarray").astype(np.int64)
     else:
         pairs = np.zeros((0, 2), dtype=np.int64)
-    return _sorted_real_pairs(pairs.reshape(-1, 2), n, xe, reach)
+    i, j = _sorted_real_pairs(pairs.reshape(-1, 2), n, xe, reach)
+    if size > 1:
+        mine = i % size == rank
+        i, j = i[mine], j[mine]
+    return i, j
 
 
 def _sorted_real_pairs(pairs: IntArray, n: int, x: Array, reach: Array
@@ -1129,7 +1159,7 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
         return int((x1 - x0) / side) + 1, int((y1 - y0) / side) + 1, x0, y0, side
 
     @_nb.njit(cache=True)
-    def _grid_pairs_loop(x, reach, n, side, new, extra):  # pragma: no cover
+    def _grid_pairs_loop(x, reach, n, side, new, extra, rank, size):  # pragma: no cover
         """Pairs (i, j), i < j, i < n, |xᵢ − xⱼ| < (reachᵢ + reachⱼ)/2, sorted by (i, j).
 
         The points are binned (a counting sort) in square cells of ``side``; each real
@@ -1137,7 +1167,7 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
         ⌈that/side⌉ cells around its own, and keeps them insertion-sorted. With a mask
         ``new`` (one flag per point) only the pairs with a new point are made, from the new
         points (real or not), within (reachᵢ + reachⱼ)/2 + ``extra``, and sorted after: a
-        counting sort by i, then each i's j."""
+        counting sort by i, then each i's j. Only the pairs with i % size == rank."""
         some = new.shape[0] > 0
         N = x.shape[0]
         if N == 0 or n == 0:
@@ -1165,7 +1195,7 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
         buf = np.empty(256, dtype=np.int64)
         total = 0
         for k in range(N if some else n):
-            if some and not new[k]:
+            if (some and not new[k]) or (not some and k % size != rank):
                 continue
             rk = reach[k]
             w = math.ceil((0.5 * (rk + rmax) + extra) / side)
@@ -1201,9 +1231,11 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
                 pi, pj = gi, gj
             for a in range(m):
                 q = buf[a]
-                pi[total + a] = min(k, q)
-                pj[total + a] = max(k, q)
-            total += m
+                i = min(k, q)
+                if i % size == rank:
+                    pi[total] = i
+                    pj[total] = max(k, q)
+                    total += 1
         if not some:
             return pi[:total].copy(), pj[:total].copy()
         # the new points' pairs: a counting sort by i, then each row's j by insertion
@@ -1637,6 +1669,13 @@ def compute_rates(particles: ParticleSet, mode: GeometryMode,
         t3 = time.perf_counter()
         S = _pair_sums_numpy(i, j, n, dx, hij, *common)
         n_pairs = int(i.shape[0])
+    if search.comm is not None:  # this rank's pairs only: add the sums over the ranks
+        if S.Fr is None:
+            S.Fr = np.zeros((xe.shape[0], 2))
+        *sums, count = search.reduce_sums([S.A, S.Gv, S.Gs, S.Fs, S.Fv, S.es, S.ev, S.Fr,
+                                           np.array([float(n_pairs)])])
+        S = _PairSums(*sums)
+        n_pairs = int(count[0])
     t4 = time.perf_counter()
     corrected_vg = _finish_numba if opt.backend == "numba" and HAVE_NUMBA else _finish_numpy
     D, Wsp, L, drho, dv, de, bad = corrected_vg(S, x, v, h, rho, sig, axi, opt, corrected)

@@ -168,6 +168,10 @@ def test_grid_candidate_pairs_equal_the_tree_pairs(layout):
     ref = sph._sorted_real_pairs_numpy(tree.reshape(-1, 2), n, x, reach)
     for a, b in zip(got, ref):
         np.testing.assert_array_equal(a, b)
+    for rank in range(2):  # split over two ranks by i % 2 (grid or tree alike)
+        part = sph._candidate_pairs(x, reach, n, R, rank, 2)
+        for a, b in zip(part, ref):
+            np.testing.assert_array_equal(a, b[ref[0] % 2 == rank])
     assert layout == "one_point" or got[0].size > N
 
 
@@ -190,12 +194,19 @@ def test_grid_pairs_with_graded_reach_and_a_mask_equal_brute_force(extra):
     i_new, j_new = np.nonzero(near & (new[:, None] | new[None, :]))
     for side in (reach.max(), 0.5 * reach.max(), 0.1):
         if extra == 0.0:
-            got = sph._grid_pairs_loop(x, reach, n, float(side), sph._NO_MASK, 0.0)
+            got = sph._grid_pairs_loop(x, reach, n, float(side), sph._NO_MASK, 0.0, 0, 1)
             np.testing.assert_array_equal(got[0], i_all)
             np.testing.assert_array_equal(got[1], j_all)
-        got = sph._grid_pairs_loop(x, reach, n, float(side), new, extra)
+        got = sph._grid_pairs_loop(x, reach, n, float(side), new, extra, 0, 1)
         np.testing.assert_array_equal(got[0], i_new)
         np.testing.assert_array_equal(got[1], j_new)
+    # Split over 3 ranks: rank r keeps the pairs with i % 3 == r, the same ones.
+    for rank in range(3):
+        mask = sph._NO_MASK if extra == 0.0 else new
+        ref_i, ref_j = (i_all, j_all) if extra == 0.0 else (i_new, j_new)
+        got = sph._grid_pairs_loop(x, reach, n, 0.5 * float(reach.max()), mask, extra, rank, 3)
+        np.testing.assert_array_equal(got[0], ref_i[ref_i % 3 == rank])
+        np.testing.assert_array_equal(got[1], ref_j[ref_i % 3 == rank])
     assert i_all.size > 5 * N and 0 < i_new.size < i_all.size
 
 
