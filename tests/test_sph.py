@@ -298,6 +298,46 @@ def test_reuse_decision_compiled_equals_numpy(mode, monkeypatch):
     assert 1 < sum(decisions[0]) < 40
 
 
+def test_pair_work_split_over_ranks_gives_the_rates_of_one_rank(mode):
+    """Under mpirun the neighbour pairs are split over the ranks (i % size) and the sums
+    added in rank order: the rates equal those of the whole list on one rank to round-off
+    (the sums are grouped differently), and are the same bits on every rank, through
+    appends and ghost changes that the split list follows. Serially it is the one list."""
+    from mpi4py import MPI
+    comm = MPI.COMM_WORLD
+    rng = np.random.default_rng(17)  # the same particles on every rank
+    ps = make_block(mode, nx=10, ny=8, seed=9, random_state=True)
+    pool = make_block(mode, nx=10, ny=4, seed=10, random_state=True)
+    pool.x = pool.x + np.array([0.0, 8 * DX])
+    on = rng.uniform(size=pool.n) < 0.7
+    split = sph.NeighbourSearch(support=2.0, skin=0.2, comm=comm)
+    opt = sph.SPHOptions(skin=0.2)
+    for step in range(12):
+        if step % 4 == 3:
+            src = rng.choice(np.flatnonzero(on), 2, replace=False)
+            ps.append(m=pool.m[src], rho=pool.rho[src], rho0=pool.rho0[src], x=pool.x[src],
+                      v=pool.v[src], h=pool.h[src], h0=pool.h0[src], sdev=pool.sdev[src],
+                      p=pool.p[src], q=pool.q[src], c=pool.c[src])
+            on[src] = False
+        g = np.flatnonzero(on)
+        ghosts = sph.GhostSet(x=pool.x[g], v=pool.v[g], m=pool.m[g], rho=pool.rho[g],
+                              h=pool.h[g], c=pool.c[g], sdev=pool.sdev[g], p=pool.p[g],
+                              q=pool.q[g], ids=g.astype(np.int64))
+        a = sph.compute_rates(ps, mode, opt, ghosts, split)
+        b = sph.compute_rates(ps, mode, opt, ghosts, sph.NeighbourSearch(support=2.0,
+                                                                         skin=0.2))
+        assert a.n_pairs == b.n_pairs
+        for name in ("D", "dv_dt", "de_dt", "ghost_force"):
+            got, ref = getattr(a, name), getattr(b, name)
+            scale = float(np.abs(ref).max())
+            np.testing.assert_allclose(got, ref, rtol=0.0, atol=1e-12 * scale,
+                                       err_msg=f"{name} at step {step}")
+            assert all(np.array_equal(got, other) for other in comm.allgather(got))
+        if comm.size > 1:
+            assert 0 < split.n_candidates < b.n_candidates
+        ps.x = np.abs(ps.x + rng.normal(0.0, 0.01 * DX, ps.x.shape))
+
+
 def test_neighbour_list_follows_appended_particles_and_changing_ghosts(mode):
     """Conversions append particles and change the ghost set; the list follows them
     (NeighbourSearch._extend) instead of rebuilding. Over a random walk with appends, ghosts
