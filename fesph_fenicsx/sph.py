@@ -742,8 +742,10 @@ def _check_finite_points(xe: Array) -> None:
 
 
 def _grid_side(reach: Array) -> float:
-    """The cell side of the candidate grid: half the largest reach (a point of the largest
-    reach scans 5 x 5 cells, one of half of it or less 3 x 3)."""
+    """The cell side of the candidate grid: half the largest reach, so a real point scans the
+    5 × 5 cells around its own (its partners lie within (its reach + the largest)/2); with
+    the largest reach as the side, its 3 × 3 cells would cover 1.44 times the area (timed in
+    benchmarks/MEASUREMENTS.md)."""
     return 0.5 * float(reach.max(initial=0.0))
 
 
