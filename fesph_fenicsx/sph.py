@@ -750,12 +750,18 @@ def _grid_side(reach: Array) -> float:
 
 
 def _grid_fits(xe: Array, side: float) -> bool:
-    """Whether a cell grid of ``side`` over the points is dense enough to use (at most 8
-    cells per point: not a sparse cloud with a far-flung particle). Numba only."""
+    """Whether a cell grid of ``side`` over the points is dense enough to use: at most 32
+    cells per point (8 of twice the side, the largest reach), i.e. not a sparse cloud with
+    a far-flung particle. The cell count is estimated in floating point first, so a point
+    far enough away to overflow the grid's integer shape takes the tree too."""
     if xe.shape[0] == 0 or not side > 0.0:
         return False
+    span = xe.max(axis=0) - xe.min(axis=0)
+    limit = 32 * xe.shape[0] + 256
+    if (span[0] / side + 1.0) * (span[1] / side + 1.0) > 2.0 * limit:
+        return False
     nx, ny = _grid_shape(xe, float(side))[:2]
-    return nx * ny <= 8 * xe.shape[0] + 64
+    return nx * ny <= limit
 
 
 def _candidate_pairs(xe: Array, reach: Array, n: int, radius: float, rank: int = 0,
@@ -870,8 +876,9 @@ def _pair_sums_numpy(i: IntArray, j: IntArray, n: int, dx: Array, hij: Array, ka
     g = kernel_gradW(dx, he)
     idx = np.concatenate([i, j])
 
-    def scatter(wi: Array, wj: Array) -> Array:
-        return np.bincount(idx, weights=np.concatenate([wi, wj]), minlength=ne)[:n]
+    def scatter(wi: Array, wj: Array) -> Array:  # (bincount of nothing is int64: cast)
+        return np.bincount(idx, weights=np.concatenate([wi, wj]),
+                           minlength=ne)[:n].astype(np.float64, copy=False)
 
     Vi, Vj = Ve[i], Ve[j]
     A = np.empty((n, 2, 2))
@@ -1482,7 +1489,8 @@ class Rates:
         de_visc_dt: (n,) viscous heating ½ Σⱼ m′ⱼ Πᵢⱼ vᵢⱼ·∇ᵢWᵢⱼ ≥ 0, W/kg. When energy is
             integrated by ``constitutive.update`` (σ:D/ρ from D), add this separately.
         fallback: (n,) bool, particles whose A was singular (uncorrected sum used).
-        n_pairs: active pairs (|xᵢⱼ| < κh_ij). n_candidates: pairs in the Verlet list.
+        n_pairs: active pairs (|xᵢⱼ| < κh_ij). n_candidates: pairs in the Verlet list (of
+            this rank, when the search splits the pairs over ranks; n_pairs is the total).
         n_mirrors, n_ghosts: extended points. rebuilt: whether the list was rebuilt.
         ghost_force: (n_ghosts, 2) force on each ghost, N: minus the sum of the pair forces
             its pairs put on the real particles (mirrored ghosts folded back), so returning

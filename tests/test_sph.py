@@ -175,6 +175,23 @@ def test_grid_candidate_pairs_equal_the_tree_pairs(layout):
     assert layout == "one_point" or got[0].size > N
 
 
+def test_candidate_pairs_with_a_point_far_enough_to_overflow_a_grid():
+    """A finite point 1e17 m away would overflow the grid's integer shape: the k-d tree
+    takes the list, and the pairs are still right."""
+    x = np.array([[0.0, 0.0], [0.5e-3, 0.0], [1e17, 0.0]])
+    reach = np.full(3, 2e-3)
+    i, j = sph._candidate_pairs(x, reach, 3, 2e-3)
+    assert i.tolist() == [0] and j.tolist() == [1]
+
+
+@pytest.mark.parametrize("backend", ["numpy", "numba"])
+def test_rates_of_no_particles(mode, backend):
+    """No particles: empty rates of the right shapes on both backends (NumPy's bincount
+    of nothing is an integer array; the sums stay float)."""
+    r = sph.compute_rates(sph.ParticleSet(), mode, sph.SPHOptions(backend=backend))
+    assert r.dv_dt.shape == (0, 2) and r.D.shape == (0, 3, 3) and r.n_pairs == 0
+
+
 @pytest.mark.skipif(not sph.HAVE_NUMBA, reason="the cell grid is compiled")
 @pytest.mark.parametrize("extra", [0.0, 0.05])
 def test_grid_pairs_with_graded_reach_and_a_mask_equal_brute_force(extra):
