@@ -932,6 +932,7 @@ def _pair_sums_numpy(i: IntArray, j: IntArray, n: int, dx: Array, hij: Array, ka
 
 
 _NO_MASK = np.zeros(0, dtype=np.bool_)
+_NO_IDS = np.zeros(0, dtype=np.int64)  # no ghosts: the list still follows appends
 #: The ghost arguments of ``_extend_loop`` without ghosts: x, v, h, m, ρ, c, s, p, q.
 _NO_GHOST_FIELDS = ((np.zeros((0, 2)),) * 2 + (np.zeros(0),) * 4 + (np.zeros((0, 3, 3)),)
                     + (np.zeros(0),) * 2)
@@ -1648,7 +1649,7 @@ def compute_rates(particles: ParticleSet, mode: GeometryMode,
     ng = 0 if g is None else len(g)
     xg = np.zeros((0, 2)) if g is None else np.asarray(g.x, dtype=np.float64)
     hg = np.zeros(0) if g is None else np.asarray(g.h, dtype=np.float64)
-    rebuilt = search.update(x, h, mode, xg, hg, None if g is None else g.ids,
+    rebuilt = search.update(x, h, mode, xg, hg, _NO_IDS if g is None else g.ids,
                             particles.id)
     # extended arrays
     t1 = time.perf_counter()

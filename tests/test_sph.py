@@ -315,6 +315,27 @@ def test_reuse_decision_compiled_equals_numpy(mode, monkeypatch):
     assert 1 < sum(decisions[0]) < 40
 
 
+def test_neighbour_list_follows_appends_without_ghosts(mode):
+    """Particles appended with no ghosts at all are followed too (an extension, not a
+    rebuild), and the rates equal those of a fresh list bit for bit."""
+    ps = make_block(mode, nx=10, ny=8, seed=3, random_state=True)
+    pool = make_block(mode, nx=10, ny=2, seed=6, random_state=True)
+    pool.x = pool.x + np.array([0.0, 8 * DX])
+    kept = sph.NeighbourSearch(support=2.0, skin=0.2)
+    opt = sph.SPHOptions(skin=0.2)
+    sph.compute_rates(ps, mode, opt, None, kept)
+    for k in range(3):
+        src = np.array([2 * k, 2 * k + 1])
+        ps.append(m=pool.m[src], rho=pool.rho[src], rho0=pool.rho0[src], x=pool.x[src],
+                  v=pool.v[src], h=pool.h[src], h0=pool.h0[src], sdev=pool.sdev[src],
+                  p=pool.p[src], q=pool.q[src], c=pool.c[src])
+        a = sph.compute_rates(ps, mode, opt, None, kept)
+        b = sph.compute_rates(ps, mode, opt, None, sph.NeighbourSearch(support=2.0, skin=0.2))
+        for name in ("D", "dv_dt", "de_dt"):
+            assert np.array_equal(getattr(a, name), getattr(b, name)), (k, name)
+    assert (kept.n_builds, kept.n_extends) == (1, 3)
+
+
 def test_pair_work_split_over_ranks_gives_the_rates_of_one_rank(mode):
     """Under mpirun the neighbour pairs are split over the ranks (i % size) and the sums
     added in rank order: the rates equal those of the whole list on one rank to round-off
