@@ -336,6 +336,28 @@ def test_neighbour_list_follows_appends_without_ghosts(mode):
     assert (kept.n_builds, kept.n_extends) == (1, 3)
 
 
+def test_neighbour_list_not_reused_when_particles_are_replaced(mode):
+    """Particles removed and as many appended in one step keep n the same; the reuse test
+    is geometric (each index's displacement from its reference), so a list whose indices
+    now hold other particles is rebuilt: the rates equal a fresh list's."""
+    ps = make_block(mode, nx=8, ny=8, seed=2, random_state=True)
+    kept = sph.NeighbourSearch(support=2.0, skin=0.2)
+    opt = sph.SPHOptions(skin=0.2)
+    sph.compute_rates(ps, mode, opt, None, kept)
+    far = np.flatnonzero(ps.x[:, 1] > np.quantile(ps.x[:, 1], 0.9))
+    keep = np.setdiff1d(np.arange(ps.n), far)
+    data = {k: getattr(ps, k)[far].copy() for k in ("m", "rho", "rho0", "v", "h", "h0", "sdev",
+                                                     "p", "q", "c")}
+    x_new = ps.x[far] - np.array([0.0, 6 * DX])  # the same count, elsewhere
+    ps.remove(far)
+    ps.append(x=x_new, **data)
+    assert ps.n == keep.size + far.size
+    a = sph.compute_rates(ps, mode, opt, None, kept)
+    b = sph.compute_rates(ps, mode, opt, None, sph.NeighbourSearch(support=2.0, skin=0.2))
+    for name in ("D", "dv_dt", "de_dt"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+
+
 def test_pair_work_split_over_ranks_gives_the_rates_of_one_rank(mode):
     """Under mpirun the neighbour pairs are split over the ranks (i % size) and the sums
     added in rank order: the rates equal those of the whole list on one rank to round-off
