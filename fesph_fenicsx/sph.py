@@ -1056,31 +1056,41 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
     @_nb.njit(cache=True)
     def _sorted_real_pairs_loop(pairs, n, x, reach):  # pragma: no cover
         m = pairs.shape[0]
-        keep = np.zeros(m, dtype=np.bool_)
-        start = np.zeros(n + 1, dtype=np.int64)
-        for k in range(m):
-            a, b = pairs[k, 0], pairs[k, 1]
+        pi = np.empty(m, dtype=np.int64)
+        pj = np.empty(m, dtype=np.int64)
+        k = 0
+        for c in range(m):
+            a, b = pairs[c, 0], pairs[c, 1]
             if a < n:
                 d0 = x[a, 0] - x[b, 0]
                 d1 = x[a, 1] - x[b, 1]
                 lim = 0.5 * (reach[a] + reach[b])
                 if d0 * d0 + d1 * d1 < lim * lim:
-                    keep[k] = True
-                    start[a + 1] += 1
+                    pi[k], pj[k] = a, b
+                    k += 1
+        return _sort_pairs_loop(pi[:k], pj[:k], n)
+
+    @_nb.njit(cache=True)
+    def _sort_pairs_loop(pi, pj, n):  # pragma: no cover
+        """Pairs (pi, pj), pi < n, sorted by (i, j): a counting sort by i, then each i's
+        few j sorted."""
+        m = pi.shape[0]
+        start = np.zeros(n + 1, dtype=np.int64)
+        for k in range(m):
+            start[pi[k] + 1] += 1
         for a in range(n):
             start[a + 1] += start[a]
-        pi = np.empty(start[n], dtype=np.int64)
-        pj = np.empty(start[n], dtype=np.int64)
+        oi = np.empty(m, dtype=np.int64)
+        oj = np.empty(m, dtype=np.int64)
         fill = start[:n].copy()
         for k in range(m):
-            if keep[k]:
-                a = pairs[k, 0]
-                pj[fill[a]] = pairs[k, 1]
-                fill[a] += 1
+            a = pi[k]
+            oj[fill[a]] = pj[k]
+            fill[a] += 1
         for a in range(n):
-            pi[start[a]:start[a + 1]] = a
-            pj[start[a]:start[a + 1]].sort()
-        return pi, pj
+            oi[start[a]:start[a + 1]] = a
+            oj[start[a]:start[a + 1]].sort()
+        return oi, oj
 
     @_nb.njit(cache=True)
     def _extend_loop(x, v, h, m, rho, c, sdev, p, q, xg, vg, hg, mg, rhog, cg, sdevg, pg,
@@ -1248,29 +1258,7 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
                     total += 1
         if not some:
             return pi[:total].copy(), pj[:total].copy()
-        # the new points' pairs: a counting sort by i, then each row's j by insertion
-        row = np.zeros(n + 1, dtype=np.int64)
-        for p in range(total):
-            row[pi[p] + 1] += 1
-        for i in range(n):
-            row[i + 1] += row[i]
-        at = row[:-1].copy()
-        oi = np.empty(total, dtype=np.int64)
-        oj = np.empty(total, dtype=np.int64)
-        for p in range(total):
-            i = pi[p]
-            oi[at[i]] = i
-            oj[at[i]] = pj[p]
-            at[i] += 1
-        for i in range(n):
-            for a in range(row[i] + 1, row[i + 1]):
-                j = oj[a]
-                b = a
-                while b > row[i] and oj[b - 1] > j:
-                    oj[b] = oj[b - 1]
-                    b -= 1
-                oj[b] = j
-        return oi, oj
+        return _sort_pairs_loop(pi[:total], pj[:total], n)  # the new points' pairs
 
     @_nb.njit(cache=True)
     def _translate_pairs_loop(pi, pj, n0, nmr0, ng0, mirror_ghost0, n1, nmr1, ng1, gmap,
