@@ -16,13 +16,11 @@ counts), with its particle energy setting (σ:D, ``sph_energy="constitutive"``).
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
 import statistics
 import time
 from pathlib import Path
 
+from _report import machine_meta, stage_table, title, write
 from mpi4py import MPI
 
 from fesph_fenicsx import Settings, Simulation
@@ -89,15 +87,8 @@ def main() -> None:
     ratios = {case: [c["wall_s"] / s["wall_s"]
                      for c, s in zip(runs[(case, "coupled")], runs[(case, "sph")])]
               for case in args.cases}
-    meta = {"machine": platform.node(), "processor": platform.processor(),
-            "python": platform.python_version(), "ranks": comm.size,
-            "date": time.strftime("%Y-%m-%d %H:%M"),
-            "load_average_at_end": [round(x, 2) for x in os.getloadavg()]}
-    args.out.with_suffix(".json").write_text(json.dumps(
-        {"meta": meta, "rows": rows, "coupled_over_sph": ratios}, indent=2))
-    lines = [f"# Rod-on-target benchmark ({meta['date']}, {comm.size} rank(s), "
-             f"{meta['processor'] or 'cpu'}, Python {meta['python']}, load average at end "
-             f"{meta['load_average_at_end']})", "",
+    meta = machine_meta(comm)
+    lines = [title("Rod-on-target", meta), "",
              f"Medians of {args.repeat} rounds in one process, after a warm-up that compiles "
              "the kernels; each round runs the methods of a case back to back. The scenes "
              "are demos/demo_rod_target.py's (the paper's point counts), particles with "
@@ -115,15 +106,9 @@ def main() -> None:
     for case, rr in ratios.items():
         lines.append(f"| {case} | " + ", ".join(f"{x:.2f}" for x in rr)
                      + f" | {statistics.median(rr):.2f} |")
-    stage_names = sorted({s for r in rows for s in r["stages"]})
-    lines += ["", "Per-stage seconds (medians; `neighbours` is a part of `sph_rates`).", "",
-              "| case | method | " + " | ".join(stage_names) + " |",
-              "|" + "---|" * (2 + len(stage_names))]
-    for r in rows:
-        lines.append(f"| {r['case']} | {r['method']} | "
-                     + " | ".join(f"{r['stages'].get(s, 0.0):.2f}" for s in stage_names) + " |")
-    args.out.with_suffix(".md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    lines += ["", "Per-stage seconds (medians; `neighbours` is a part of `sph_rates`).", ""]
+    lines += stage_table(rows, ("case", "method"), 2)
+    write(args.out, {"meta": meta, "rows": rows, "coupled_over_sph": ratios}, lines)
 
 
 if __name__ == "__main__":

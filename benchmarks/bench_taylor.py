@@ -12,14 +12,12 @@ cell-step (or particle-step), per-stage seconds; medians of ``--repeat`` runs in
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
 import statistics
 import time
 from pathlib import Path
 
 import numpy as np
+from _report import machine_meta, stage_table, title, write
 from mpi4py import MPI
 
 from fesph_fenicsx import Settings, Simulation
@@ -105,17 +103,8 @@ def main() -> None:
               for _, res in plan if ("coupled", res) in runs and ("sph", res) in runs}
     if comm.rank != 0:
         return
-    meta = {"machine": platform.node(), "processor": platform.processor(),
-            "python": platform.python_version(), "ranks": comm.size,
-            "date": time.strftime("%Y-%m-%d %H:%M"),
-            "load_average_at_end": [round(x, 2) for x in os.getloadavg()]}
-    args.out.with_suffix(".json").write_text(json.dumps(
-        {"meta": meta, "rows": rows, "coupled_over_sph": {str(k): v for k, v in ratios.items()}},
-        indent=2))
-    stage_names = sorted({s for r in rows for s in r["stages"]})
-    lines = [f"# Taylor impact benchmark ({meta['date']}, {comm.size} rank(s), "
-             f"{meta['processor'] or 'cpu'}, Python {meta['python']}, load average at end "
-             f"{meta['load_average_at_end']})", "",
+    meta = machine_meta(comm)
+    lines = [title("Taylor impact", meta), "",
              f"Medians of {args.repeat} rounds in one process (each round runs every row once, "
              "after a warm-up that compiles the kernels). `to rest` runs stop at KE < 1 % of "
              "the initial value; the others run to a fixed short time to measure the cost.",
@@ -150,14 +139,10 @@ def main() -> None:
                      f"{ns(r['particle_limit_mean_ns'])} |")
     lines += ["", "Per-stage seconds (medians). `neighbours` is a part of `sph_rates` (the "
               "neighbour-list upkeep inside each rate evaluation), and so is the `ghosts` time "
-              "of the rate calls; `setup` is the simulation's construction.", "",
-              "| method | res | " + " | ".join(stage_names) + " |",
-              "|" + "---|" * (2 + len(stage_names))]
-    for r in rows:
-        lines.append(f"| {r['method']} | {r['resolution']} | "
-                     + " | ".join(f"{r['stages'].get(s, 0.0):.3f}" for s in stage_names) + " |")
-    args.out.with_suffix(".md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+              "of the rate calls; `setup` is the simulation's construction.", ""]
+    lines += stage_table([{**r, "res": r["resolution"]} for r in rows], ("method", "res"), 3)
+    write(args.out, {"meta": meta, "rows": rows,
+                     "coupled_over_sph": {str(k): v for k, v in ratios.items()}}, lines)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,42 @@
+"""What the benchmark scripts share: the machine's description and the report's tables."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+
+def machine_meta(comm) -> dict:
+    """The machine, Python, ranks, date and load average of a benchmark run."""
+    return {"machine": platform.node(), "processor": platform.processor(),
+            "python": platform.python_version(), "ranks": comm.size,
+            "date": time.strftime("%Y-%m-%d %H:%M"),
+            "load_average_at_end": [round(x, 2) for x in os.getloadavg()]}
+
+
+def title(name: str, meta: dict) -> str:
+    return (f"# {name} benchmark ({meta['date']}, {meta['ranks']} rank(s), "
+            f"{meta['processor'] or 'cpu'}, Python {meta['python']}, load average at end "
+            f"{meta['load_average_at_end']})")
+
+
+def stage_table(rows: list[dict], keys: tuple[str, str], digits: int) -> list[str]:
+    """Markdown rows of the per-stage seconds, one row per run, labelled by ``keys``."""
+    names = sorted({s for r in rows for s in r["stages"]})
+    lines = [f"| {keys[0]} | {keys[1]} | " + " | ".join(names) + " |",
+             "|" + "---|" * (2 + len(names))]
+    for r in rows:
+        lines.append(f"| {r[keys[0]]} | {r[keys[1]]} | "
+                     + " | ".join(f"{r['stages'].get(s, 0.0):.{digits}f}" for s in names)
+                     + " |")
+    return lines
+
+
+def write(out: Path, payload: dict, lines: list[str]) -> None:
+    """``out``.json (the numbers) and ``out``.md (the tables), and the tables printed."""
+    out.with_suffix(".json").write_text(json.dumps(payload, indent=2))
+    out.with_suffix(".md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
