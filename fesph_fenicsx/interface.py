@@ -540,7 +540,8 @@ def find_contacts(slave_x: npt.ArrayLike, seg_nodes: npt.ArrayLike, node_x: npt.
                   *, depth_fraction: float = DEPTH_FRACTION_DEFAULT,
                   max_depth: float | None = None, xi_tol: float = XI_TOL_DEFAULT,
                   slave_node: npt.ArrayLike | None = None,
-                  candidates: tuple[npt.ArrayLike, npt.ArrayLike] | None = None) -> Contacts:
+                  candidates: tuple[npt.ArrayLike, npt.ArrayLike] | None = None,
+                  seg_length: npt.ArrayLike | None = None) -> Contacts:
     """Penetrating slave points vs master segments (spatial search, not all pairs).
 
     A slave p penetrates segment k (x₁ → x₂, length L, outward normal n) when
@@ -563,6 +564,7 @@ def find_contacts(slave_x: npt.ArrayLike, seg_nodes: npt.ArrayLike, node_x: npt.
         candidates: (slave indices, segment indices) of candidate pairs that include every
             penetrating pair (e.g. from :class:`VerletPairs` with
             :func:`contact_search_radius`), instead of the k-d tree search.
+        seg_length: (S,) the segments' lengths at ``node_x`` if the caller has them (m).
 
     Returns:
         :class:`Contacts`, one row per penetrating slave, sorted by slave index.
@@ -573,7 +575,11 @@ def find_contacts(slave_x: npt.ArrayLike, seg_nodes: npt.ArrayLike, node_x: npt.
     empty = Contacts(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
     if xsl.shape[0] == 0 or seg.shape[0] == 0:
         return empty
-    length, _, _ = segment_geometry(seg, xn)
+    length = (segment_geometry(seg, xn)[0] if seg_length is None
+              else np.asarray(seg_length, dtype=np.float64))
+    if length.shape != (seg.shape[0],):
+        raise ValueError(f"find_contacts: seg_length has shape {length.shape}, "
+                         f"expected ({seg.shape[0]},)")
     if not np.all(length > 0.0):
         k = int(np.flatnonzero(~(length > 0.0))[0])
         raise ValueError(f"find_contacts: segment {k} (nodes {seg[k].tolist()}) has zero length")

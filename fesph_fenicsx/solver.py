@@ -42,7 +42,6 @@ from .interface import (
     ghost_reaction,
     owned_nodes_among,
     points_in_active_cells,
-    scatter_nodes,
     segment_geometry,
     shifted_segments,
     slide_line_apply,
@@ -314,6 +313,13 @@ class Simulation:
 
     def _sum(self, value):
         return self.comm.allreduce(value, op=MPI.SUM)
+
+    def _sum_counts(self, *counts: int) -> tuple[int, ...]:
+        """Collective. Integer counts summed over the ranks (no collective on one rank)."""
+        buf = np.array(counts, dtype=np.int64)
+        if self.comm.size > 1:
+            self.comm.Allreduce(MPI.IN_PLACE, buf, op=MPI.SUM)
+        return tuple(int(c) for c in buf)
 
     def kinetic_energy(self) -> float:
         P = self.particles
@@ -638,8 +644,7 @@ class Simulation:
         slide lines and the body contacts share it while no cell has failed)."""
         fe = self.fe
         alive = fe.active & ~fe.failed
-        n_act, n_alive = (int(c) for c in self.comm.allreduce(
-            np.array([int(fe.active.sum()), int(alive.sum())])))
+        n_act, n_alive = self._sum_counts(int(fe.active.sum()), int(alive.sum()))
         use_alive = alive_only and n_alive != n_act
         key = (n_act, n_alive if use_alive else -1)
         cached = self._boundary_cache.get(use_alive)
@@ -775,7 +780,7 @@ class Simulation:
         active and failed cells stay the same."""
         fe = self.fe
         alive = fe.active & ~fe.failed
-        key = tuple(self.comm.allreduce(np.array([int(fe.active.sum()), int(alive.sum())])))
+        key = self._sum_counts(int(fe.active.sum()), int(alive.sum()))
         if self._body_surface is not None and key == self._body_surface_key:
             return self._body_surface
         seg_gid = self._boundary_segment_gids(alive_only=True)
@@ -798,7 +803,16 @@ class Simulation:
         # matters: order slaves and segments by the input mesh's node numbers, which do not
         # depend on the partition (DOLFINx's global numbers do).
         seg = seg[np.lexsort((order_key[seg[:, 1]], order_key[seg[:, 0]]))]
-        self._body_surface = (gids, mine, seg, body, order_key)
+        # Per (slave body, master body): the slave nodes in input-node order and the master
+        # segments, and the node maps of the gather and scatter, all fixed with the surface.
+        seg_body = body[seg[:, 0]]
+        passes = []
+        for a in np.unique(body):
+            slaves = np.flatnonzero(body == a)
+            slaves = slaves[np.argsort(order_key[slaves], kind="stable")]
+            passes += [(int(a), int(b), slaves, seg[seg_body == b])
+                       for b in np.unique(seg_body) if b != a]
+        self._body_surface = (gids, seg, passes, NodeExchange(fe, gids, mine))
         self._body_surface_key = key
         return self._body_surface
 
@@ -810,40 +824,33 @@ class Simulation:
         and corrected identically on every rank; the energy removed is booked."""
         fe = self.fe
         with self.timers("body_contact"):
-            gids, mine, seg, body, order_key = self._body_surface_segments()
+            gids, seg, passes, exchange = self._body_surface_segments()
             self._contact_gids = np.zeros(0, dtype=np.int64)
             if seg.shape[0] == 0:
                 return
-            nodes = gather_nodes(fe, gids, mine)
+            nodes = exchange.gather(fe)
             x, v, m = nodes.x.copy(), nodes.v.copy(), nodes.m
-            seg_body = body[seg[:, 0]]
             touched, pairs = [], 0
-            for a in np.unique(body):
-                slaves = np.flatnonzero(body == a)
-                slaves = slaves[np.argsort(order_key[slaves], kind="stable")]
-                for b in np.unique(seg_body):
-                    if b == a:
-                        continue
-                    sb = seg[seg_body == b]
-                    # Candidates from a Verlet list over the segments' midpoints, one per
-                    # (slave body, master body), kept while the surface is the same.
-                    length, _, _ = segment_geometry(sb, x)
-                    radius = contact_search_radius(length, DEPTH_FRACTION_DEFAULT * length)
-                    search = self._body_pairs.setdefault((int(a), int(b)), VerletPairs())
-                    cand = search.pairs(x[slaves], 0.5 * (x[sb[:, 0]] + x[sb[:, 1]]), radius,
-                                        key=self._body_surface_key)
-                    hits = find_contacts(x[slaves], sb, x, candidates=cand)
-                    if hits.slave.size == 0:
-                        continue
-                    sl = slaves[hits.slave]
-                    slide_line_apply(x, v, m, x, v, m, sl, sb, hits.segment, dt=dt)
-                    pairs += int(sl.size)
-                    touched += [sl, sb[hits.segment].ravel()]
+            for a, b, slaves, sb in passes:
+                # Candidates from a Verlet list over the segments' midpoints, one per
+                # (slave body, master body), kept while the surface is the same.
+                length, _, _ = segment_geometry(sb, x)
+                radius = contact_search_radius(length, DEPTH_FRACTION_DEFAULT * length)
+                search = self._body_pairs.setdefault((a, b), VerletPairs())
+                cand = search.pairs(x[slaves], 0.5 * (x[sb[:, 0]] + x[sb[:, 1]]), radius,
+                                    key=self._body_surface_key)
+                hits = find_contacts(x[slaves], sb, x, candidates=cand, seg_length=length)
+                if hits.slave.size == 0:
+                    continue
+                sl = slaves[hits.slave]
+                slide_line_apply(x, v, m, x, v, m, sl, sb, hits.segment, dt=dt)
+                pairs += int(sl.size)
+                touched += [sl, sb[hits.segment].ravel()]
             if not touched:
                 return
             held = fe.x[fe.fixed]  # a held component (axis: r = 0) keeps its position too
             v_pred = fe.v.copy()
-            scatter_nodes(fe, nodes, x, v)
+            exchange.scatter(fe, x, v)
             fe.v[fe.fixed] = 0.0
             fe.x[fe.fixed] = held
             # Booked: the work of the contact impulses on the time-centred velocity,

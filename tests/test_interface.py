@@ -326,6 +326,14 @@ def test_find_contacts_matches_brute_force(seed, with_nodes):
     np.testing.assert_array_equal(c.segment, sg)
     np.testing.assert_allclose(c.xi, xi, rtol=0, atol=4 * EPS)
     np.testing.assert_allclose(c.depth, dp, rtol=0, atol=4 * EPS)
+    # The segments' lengths given by the caller (the body contacts have them): the same.
+    length = segment_geometry(seg, xn)[0]
+    c2 = find_contacts(xs, seg, xn, depth_fraction=0.5, xi_tol=1e-6, slave_node=slave_node,
+                       seg_length=length)
+    for name in ("slave", "segment", "xi", "depth"):
+        np.testing.assert_array_equal(getattr(c2, name), getattr(c, name))
+    with pytest.raises(ValueError, match="seg_length has shape"):
+        find_contacts(xs, seg, xn, seg_length=length[:-1])
 
 
 # --------------------------------------------------------------------------------------------
