@@ -516,6 +516,15 @@ def rigid_wall_correct(x: npt.ArrayLike, v: npt.ArrayLike, m: npt.ArrayLike,
 # --------------------------------------------------------------------------------------------
 
 
+def segment_lengths(seg_nodes: npt.ArrayLike, node_x: npt.ArrayLike) -> Array:
+    """(S,) lengths of segments (node 1 → node 2), m: the length of :func:`segment_geometry`
+    without its tangents and normals."""
+    seg = np.asarray(seg_nodes, dtype=np.int64).reshape(-1, 2)
+    xn = np.asarray(node_x, dtype=np.float64)
+    t = xn[seg[:, 1]] - xn[seg[:, 0]]
+    return np.hypot(t[:, 0], t[:, 1])
+
+
 def segment_geometry(seg_nodes: npt.ArrayLike, node_x: npt.ArrayLike
                      ) -> tuple[Array, Array, Array]:
     """Length, unit tangent and outward unit normal of oriented segments.
@@ -572,10 +581,9 @@ def find_contacts(slave_x: npt.ArrayLike, seg_nodes: npt.ArrayLike, node_x: npt.
     xsl = np.asarray(slave_x, dtype=np.float64).reshape(-1, 2)
     seg = np.asarray(seg_nodes, dtype=np.int64).reshape(-1, 2)
     xn = np.asarray(node_x, dtype=np.float64).reshape(-1, 2)
-    empty = Contacts(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
     if xsl.shape[0] == 0 or seg.shape[0] == 0:
-        return empty
-    length = (segment_geometry(seg, xn)[0] if seg_length is None
+        return Contacts(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
+    length = (segment_lengths(seg, xn) if seg_length is None
               else np.asarray(seg_length, dtype=np.float64))
     if length.shape != (seg.shape[0],):
         raise ValueError(f"find_contacts: seg_length has shape {length.shape}, "

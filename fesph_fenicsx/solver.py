@@ -42,7 +42,7 @@ from .interface import (
     ghost_reaction,
     owned_nodes_among,
     points_in_active_cells,
-    segment_geometry,
+    segment_lengths,
     shifted_segments,
     slide_line_apply,
     sliding_surface_candidates,
@@ -834,7 +834,7 @@ class Simulation:
             for a, b, slaves, sb in passes:
                 # Candidates from a Verlet list over the segments' midpoints, one per
                 # (slave body, master body), kept while the surface is the same.
-                length, _, _ = segment_geometry(sb, x)
+                length = segment_lengths(sb, x)
                 radius = contact_search_radius(length, DEPTH_FRACTION_DEFAULT * length)
                 search = self._body_pairs.setdefault((a, b), VerletPairs())
                 cand = search.pairs(x[slaves], 0.5 * (x[sb[:, 0]] + x[sb[:, 1]]), radius,

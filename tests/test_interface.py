@@ -11,6 +11,7 @@ from fesph_fenicsx.interface import (
     find_contacts,
     rigid_wall_correct,
     segment_geometry,
+    segment_lengths,
     slide_line_apply,
     slide_line_correct,
 )
@@ -327,7 +328,8 @@ def test_find_contacts_matches_brute_force(seed, with_nodes):
     np.testing.assert_allclose(c.xi, xi, rtol=0, atol=4 * EPS)
     np.testing.assert_allclose(c.depth, dp, rtol=0, atol=4 * EPS)
     # The segments' lengths given by the caller (the body contacts have them): the same.
-    length = segment_geometry(seg, xn)[0]
+    length = segment_lengths(seg, xn)
+    np.testing.assert_array_equal(length, segment_geometry(seg, xn)[0])
     c2 = find_contacts(xs, seg, xn, depth_fraction=0.5, xi_tol=1e-6, slave_node=slave_node,
                        seg_length=length)
     for name in ("slave", "segment", "xi", "depth"):
