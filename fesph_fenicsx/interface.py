@@ -603,7 +603,9 @@ def find_contacts(slave_x: npt.ArrayLike, seg_nodes: npt.ArrayLike, node_x: npt.
           else np.asarray(slave_node, dtype=np.int64))
     best_k, best_xi, best_d = _best_contacts(ps, ks, xsl, seg, xn, dmax, float(xi_tol), sn)
     hit = np.flatnonzero(best_k >= 0)
-    return Contacts(hit, best_k[hit], np.clip(best_xi[hit], 0.0, 1.0), best_d[hit])
+    # ξ clipped to [0, 1] (np.clip's scalar checks cost more than the clip here)
+    xi = np.minimum(np.maximum(best_xi[hit], 0.0), 1.0)
+    return Contacts(hit, best_k[hit], xi, best_d[hit])
 
 
 def contact_search_radius(length: Array, dmax: Array, xi_tol: float = XI_TOL_DEFAULT) -> float:
