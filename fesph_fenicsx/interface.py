@@ -516,12 +516,17 @@ def rigid_wall_correct(x: npt.ArrayLike, v: npt.ArrayLike, m: npt.ArrayLike,
 # --------------------------------------------------------------------------------------------
 
 
+def _segment_vectors(seg_nodes: npt.ArrayLike, node_x: npt.ArrayLike) -> Array:
+    """(S, 2) node 2 − node 1 of each segment, m."""
+    seg = np.asarray(seg_nodes, dtype=np.int64).reshape(-1, 2)
+    xn = np.asarray(node_x, dtype=np.float64)
+    return xn[seg[:, 1]] - xn[seg[:, 0]]
+
+
 def segment_lengths(seg_nodes: npt.ArrayLike, node_x: npt.ArrayLike) -> Array:
     """(S,) lengths of segments (node 1 → node 2), m: the length of :func:`segment_geometry`
     without its tangents and normals."""
-    seg = np.asarray(seg_nodes, dtype=np.int64).reshape(-1, 2)
-    xn = np.asarray(node_x, dtype=np.float64)
-    t = xn[seg[:, 1]] - xn[seg[:, 0]]
+    t = _segment_vectors(seg_nodes, node_x)
     return np.hypot(t[:, 0], t[:, 1])
 
 
@@ -536,9 +541,7 @@ def segment_geometry(seg_nodes: npt.ArrayLike, node_x: npt.ArrayLike
     Returns:
         ``(length, tangent, normal)``: (S,) m, (S, 2), (S, 2) with n = (τ_y, −τ_x).
     """
-    seg = np.asarray(seg_nodes, dtype=np.int64).reshape(-1, 2)
-    xn = np.asarray(node_x, dtype=np.float64)
-    t = xn[seg[:, 1]] - xn[seg[:, 0]]
+    t = _segment_vectors(seg_nodes, node_x)
     length = np.hypot(t[:, 0], t[:, 1])
     with np.errstate(divide="ignore", invalid="ignore"):
         tau = t / length[:, None]
