@@ -164,30 +164,44 @@ def longitudinal_sound_speed(rho: Array, p: Array, par: PointParameters) -> Arra
     return np.sqrt(cb * cb + 4.0 * par.G / (3.0 * rho))
 
 
-def min_stable_step(rho: Array, p: Array, par: PointParameters, length: Array, v: Array
-                    ) -> float:
-    """min over points of length / (c_L + |v|), s (inf for no point): the particles' CFL
-    limit before the Courant number. Compiled; the NumPy form is
-    ``np.min(length / (longitudinal_sound_speed(rho, p, par) + |v|))``."""
+def min_stable_step(rho: Array, p: Array, par: PointParameters, h: Array, v: Array,
+                    h_factor: float = 1.0) -> float:
+    """min over points of l / (c_L + |v|) with l = h / h_factor, s (inf for no point): the
+    particles' CFL limit before the Courant number. Compiled; the NumPy form is
+    ``np.min(h / h_factor / (longitudinal_sound_speed(rho, p, par) + |v|))``."""
     if np.shape(rho)[0] == 0:
         return math.inf
-    return float(_min_stable_step_kernel(_f64(rho), _f64(p), _f64(par.rho0), _f64(par.c0),
-                                         _f64(par.s), _f64(par.gamma0), _f64(par.G),
-                                         _f64(length), _f64(v)))
+    return float(_min_stable_step_kernel(_f64(rho), _f64(p), par.rho0, par.c0, par.s,
+                                         par.gamma0, par.G, _f64(h), float(h_factor),
+                                         _f64(v)))
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _min_stable_step_kernel(rho, p, rho0, c0, s, gamma0, G, length, v):  # pragma: no cover
+def _min_stable_step_kernel(rho, p, rho0, c0, s, gamma0, G, h, h_factor, v
+                            ):  # pragma: no cover
     out = np.inf
     for i in range(rho.shape[0]):
         cb = bulk_sound_speed_point(rho[i], p[i], rho0[i], c0[i], s[i], gamma0[i])
         cl = math.sqrt(cb * cb + 4.0 * G[i] / (3.0 * rho[i]))
         speed = math.sqrt(v[i, 0] ** 2 + v[i, 1] ** 2)
-        dt = length[i] / (cl + speed)
+        dt = (h[i] / h_factor) / (cl + speed)
         if math.isnan(dt):  # a NaN wins, as with np.min
             return dt
         out = min(out, dt)
     return out
+
+
+@numba.njit(cache=True)
+def first_bad_point(x, v, rho, h, e):  # pragma: no cover
+    """Index of the first point with a non-finite position, velocity, density, h or e, or
+    a density or h that is not positive; −1 if none."""
+    for i in range(rho.shape[0]):
+        ok = (np.isfinite(x[i, 0]) and np.isfinite(x[i, 1]) and np.isfinite(v[i, 0])
+              and np.isfinite(v[i, 1]) and rho[i] > 0.0 and np.isfinite(rho[i])
+              and h[i] > 0.0 and np.isfinite(h[i]) and np.isfinite(e[i]))
+        if not ok:
+            return i
+    return -1
 
 
 def von_mises(sdev: Array) -> Array:

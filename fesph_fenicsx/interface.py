@@ -53,6 +53,9 @@ import numpy.typing as npt
 from scipy.spatial import cKDTree
 
 from .constitutive import bulk_sound_speed_point
+from .sph import NU
+from .sph import GhostSet as _GhostSet
+from .sph import smoothing_length
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -368,6 +371,34 @@ def shifted_segments(xn, seg, R):  # pragma: no cover
         mid[k, 0] = 0.5 * (ends[k, 0] + ends[ns + k, 0])
         mid[k, 1] = 0.5 * (ends[k, 1] + ends[ns + k, 1])
     return length, nrm, ends, mid
+
+
+@numba.njit(cache=True)
+def _particle_contacts(ps, ks, px, s2, shifted, reach, R, xi_tol):  # pragma: no cover
+    """The search part of ``Simulation._slide_lines`` after the candidate pairs: per
+    particle the penetrated pushed-out segment of least depth (:func:`_best_contacts` with
+    the depth limit 2R and no slave node), whether any particle has one, and the particles
+    whose distance alone does not decide the contact (a hit deeper than R or than its own
+    radius outside the segment: these need the in-cell test). Returns
+    (best_k, best_d, any_hit, ask)."""
+    ns = s2.shape[0]
+    dmax = np.full(ns, 2.0 * R)
+    best_k, _, best_d = _best_contacts(ps, ks, px, s2, shifted, dmax, xi_tol,
+                                       np.full(px.shape[0], -1, dtype=np.int64))
+    any_hit = False
+    k = 0
+    for i in range(best_k.shape[0]):
+        if best_k[i] >= 0:
+            any_hit = True
+            if not ((best_d[i] - R <= 0.0) and (best_d[i] >= R - reach[i])):
+                k += 1
+    ask = np.empty(k, dtype=np.int64)
+    k = 0
+    for i in range(best_k.shape[0]):
+        if best_k[i] >= 0 and not ((best_d[i] - R <= 0.0) and (best_d[i] >= R - reach[i])):
+            ask[k] = i
+            k += 1
+    return best_k, best_d, any_hit, ask
 
 
 @numba.njit(cache=True)
@@ -1101,8 +1132,6 @@ class GhostSearch:
 
 def _inv_nu(fe) -> float:
     """1/ν of eq. (2) for the scene's mode."""
-    from .sph import NU
-
     return 1.0 / NU[fe.scene.mode]
 
 
@@ -1117,17 +1146,34 @@ def _max_cell_h(area0, rho0, rho, active, h_factor, inv_nu):  # pragma: no cover
 
 
 @numba.njit(cache=True)
-def _ghost_fields(x, v, cells, c, cell_mass, rho, p, rho0, c0, s, gamma0):  # pragma: no cover
-    """Node-mean position and velocity, mass, density and bulk sound speed of the cells
-    ``c`` as ghost particles."""
-    k = c.shape[0]
+def _ghost_fields(x, v, cells, cand, active, cell_mass, rho, p, q, sdev, rho0, c0, s, gamma0,
+                  area0, h_factor, id_base):  # pragma: no cover
+    """The active cells of ``cand`` (in that order) as ghost particles, in one pass: their
+    index, node-mean position and velocity, mass, density, bulk sound speed, deviator,
+    p, q and id, and the two factors of eq. (2), h₀ = h_factor √A₀ and ρ₀/ρ (the power is
+    left to the caller, see :func:`fe_ghosts`)."""
+    k = 0
+    for i in range(cand.shape[0]):
+        if active[cand[i]]:
+            k += 1
+    c = np.empty(k, dtype=np.int64)
     xg = np.empty((k, 2))
     vg = np.empty((k, 2))
     mg = np.empty(k)
     rg = np.empty(k)
     cg = np.empty(k)
-    for i in range(k):
-        e = c[i]
+    sg = np.empty((k, 3, 3))
+    pg = np.empty(k)
+    qg = np.empty(k)
+    ids = np.empty(k, dtype=np.int64)
+    h0 = np.empty(k)
+    ratio = np.empty(k)
+    i = 0
+    for n in range(cand.shape[0]):
+        e = cand[n]
+        if not active[e]:
+            continue
+        c[i] = e
         a, b, d = cells[e, 0], cells[e, 1], cells[e, 2]
         for j in range(2):
             xg[i, j] = (x[a, j] + x[b, j] + x[d, j]) / 3.0
@@ -1135,14 +1181,21 @@ def _ghost_fields(x, v, cells, c, cell_mass, rho, p, rho0, c0, s, gamma0):  # pr
         mg[i] = cell_mass[e]
         rg[i] = rho[e]
         cg[i] = bulk_sound_speed_point(rho[e], p[e], rho0[e], c0[e], s[e], gamma0[e])
-    return xg, vg, mg, rg, cg
+        for r in range(3):
+            for t in range(3):
+                sg[i, r, t] = sdev[e, r, t]
+        pg[i] = p[e]
+        qg[i] = q[e]
+        ids[i] = id_base + e
+        h0[i] = h_factor * np.sqrt(area0[e])
+        ratio[i] = rho0[e] / rho[e]
+        i += 1
+    return c, xg, vg, mg, rg, cg, sg, pg, qg, ids, h0, ratio
 
 
 def _cell_h(fe, c: IntArray, h_factor: float) -> Array:
     """h of cells ``c`` as ghosts: eq. (2) with h₀ = h_factor √A₀ (NumPy; the reference of
-    :func:`_max_cell_h`)."""
-    from .sph import smoothing_length
-
+    :func:`_max_cell_h` and :func:`_ghost_fields`)."""
     return smoothing_length(h_factor * np.sqrt(fe.area0[c]), fe.par.rho0[c], fe.state.rho[c],
                             fe.scene.mode)
 
@@ -1155,26 +1208,25 @@ def fe_ghosts(fe, cells: IntArray, h_factor: float):
     Replicated on every rank (like the particles). Returns a GhostSet, or None if no rank
     has ghosts.
     """
-    from .sph import GhostSet
-
-    c = cells[fe.active[cells]]
+    st, par = fe.state, fe.par
+    c, *fields, h0, ratio = _ghost_fields(
+        fe.x, fe.v, fe.cells, cells, fe.active, fe.cell_mass, st.rho, st.p, st.q, st.sdev,
+        par.rho0, par.c0, par.s, par.gamma0, fe.area0, float(h_factor),
+        int(fe.comm.rank) << _GHOST_CELL_BITS)
     data = None
     if c.size:
-        st, par = fe.state, fe.par
-        xg, vg, mg, rhog, cg = _ghost_fields(fe.x, fe.v, fe.cells, c, fe.cell_mass, st.rho,
-                                             st.p, par.rho0, par.c0, par.s, par.gamma0)
-        hg = _cell_h(fe, c, h_factor)  # NumPy's power: LLVM's differs in the last bit
-        data = (xg, vg, mg, rhog, hg, cg, st.sdev[c], st.p[c], st.q[c],
-                ghost_ids(fe.comm.rank, c))
-    parts = allgather(fe.comm, data)
+        # eq. (2) in NumPy's power (LLVM's differs in the last bit): as smoothing_length
+        hg = h0 * ratio ** _inv_nu(fe)
+        data = fields[:4] + [hg] + fields[4:]  # x, v, m, rho, h, c, sdev, p, q, ids
+    parts = [data] if fe.comm.size == 1 else allgather(fe.comm, data)
     parts = [p for p in parts if p is not None]
     if not parts:
         return None
     cat = parts[0] if len(parts) == 1 else [np.concatenate([p[k] for p in parts])
                                             for k in range(10)]
-    return GhostSet.of_checked_arrays(x=cat[0], v=cat[1], m=cat[2], rho=cat[3], h=cat[4],
-                                      c=cat[5], sdev=cat[6], p=cat[7], q=cat[8],
-                                      ids=np.asarray(cat[9], dtype=np.int64))
+    return _GhostSet.of_checked_arrays(x=cat[0], v=cat[1], m=cat[2], rho=cat[3], h=cat[4],
+                                       c=cat[5], sdev=cat[6], p=cat[7], q=cat[8],
+                                       ids=cat[9])
 
 
 def ghost_reaction(fe, ghosts, ghost_force: Array) -> Array:

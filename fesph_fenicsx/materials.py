@@ -125,6 +125,11 @@ class PointParameters:
 
     FIELDS = ("rho0", "c0", "s", "gamma0", "G", "Y0", "failure_strain", "conversion_strain")
 
+    def __post_init__(self) -> None:
+        # Contiguous float64 once here, so the compiled kernels take the arrays as they are.
+        for f in self.FIELDS:
+            setattr(self, f, np.ascontiguousarray(getattr(self, f), dtype=np.float64))
+
     @classmethod
     def gather(cls, materials: list[Material], index: npt.ArrayLike) -> PointParameters:
         """Parameters of ``materials[index[k]]`` for every point k."""

@@ -31,8 +31,8 @@ from .interface import (
     GhostSearch,
     NodeExchange,
     VerletPairs,
-    _best_contacts,
     _check_masses,
+    _particle_contacts,
     _particle_slide_kernel,
     any_point_within,
     contact_search_radius,
@@ -350,29 +350,28 @@ class Simulation:
         fe, s = self.fe, self.settings
         with self.timers("time_step"):
             dt_fe = dt_p = math.inf
-            act = fe.active
-            if act.any():
+            if fe.active.any():
                 trD = getattr(self, "_trD", None)
                 dt_fe = fe.stable_time_step(np.zeros(fe.n_cells) if trD is None else trD,
                                             s.Cq, s.Cl)
             P = self.particles
             if P.n:
                 self._check_particles()
-            if P.n and self._pending_error is None:
-                dt_p = constitutive.min_stable_step(P.rho, P.p, self._particle_par(),
-                                                    P.h / s.h_factor, P.v)
+                if self._pending_error is None:
+                    dt_p = constitutive.min_stable_step(P.rho, P.p, self._particle_par(),
+                                                        P.h, P.v, s.h_factor)
             dt_local = min(dt_fe, dt_p)
             bad = (self._pending_error is not None or not np.isfinite(self.f).all()
                    or math.isnan(dt_local) or dt_local <= 0.0)
-            buf = np.array([x if math.isfinite(x) else 1e300 for x in (dt_fe, dt_p)]
-                           + [-float(bad)])
-            out = np.empty(3)
-            self.comm.Allreduce(buf, out, op=MPI.MIN)
+            out = np.array([dt_fe if math.isfinite(dt_fe) else 1e300,
+                            dt_p if math.isfinite(dt_p) else 1e300, -float(bad)])
+            if self.comm.size > 1:
+                self.comm.Allreduce(MPI.IN_PLACE, out, op=MPI.MIN)
         if out[2] < 0:
             self._raise_collective()
         # The two stable steps (s, with the Courant number; inf without cells/particles).
-        self.dt_limits = {k: s.cfl * out[i] if out[i] < 1e300 else math.inf
-                          for i, k in enumerate(("fe", "particles"))}
+        self.dt_limits = {"fe": s.cfl * out[0] if out[0] < 1e300 else math.inf,
+                          "particles": s.cfl * out[1] if out[1] < 1e300 else math.inf}
         dt = s.cfl * min(out[0], out[1])
         if self.n == 0:
             self._dt0 = dt
@@ -386,10 +385,8 @@ class Simulation:
 
     def _check_particles(self) -> None:
         P = self.particles
-        ok = (np.isfinite(P.x).all(axis=1) & np.isfinite(P.v).all(axis=1) & (P.rho > 0)
-              & np.isfinite(P.rho) & (P.h > 0) & np.isfinite(P.h) & np.isfinite(P.e))
-        if not ok.all() and self._pending_error is None:
-            i = int(np.flatnonzero(~ok)[0])
+        i = constitutive.first_bad_point(P.x, P.v, P.rho, P.h, P.e)
+        if i >= 0 and self._pending_error is None:
             self._pending_error = (f"particle {i} (id {int(P.id[i])}) at x = {P.x[i]} m has "
                                    f"density {P.rho[i]:.6g} kg/m^3, h = {P.h[i]:.6g} m, "
                                    f"v = {P.v[i]} m/s")
@@ -731,18 +728,14 @@ class Simulation:
             radius = float(np.hypot((0.5 + XI_TOL_DEFAULT) * length.max(), 2.0 * R)) * (
                 1.0 + 1e-12)  # contact_search_radius with the depth limit 2R
             ps, ks = self._slide_pairs.pairs(P.x, mid, radius, key=self._segments_version)
-            s2 = self._shifted_pairs(ns)
-            best_k, _, best_d = _best_contacts(ps, ks, P.x, s2, shifted, np.full(ns, 2.0 * R),
-                                               XI_TOL_DEFAULT, np.full(P.n, -1, np.int64))
-            hit = best_k >= 0
-            if not hit.any():
-                return
             # Centre within its own radius outside the segment, or inside an active cell:
             # the cell test is needed only where the distance does not decide (the same
             # particles on every rank: nodes and particles are replicated here).
-            by_distance = (best_d - R <= 0.0) & (best_d >= R - reach)
+            best_k, best_d, any_hit, ask = _particle_contacts(
+                ps, ks, P.x, self._shifted_pairs(ns), shifted, reach, R, XI_TOL_DEFAULT)
+            if not any_hit:
+                return
             inside = np.zeros(P.n, dtype=bool)
-            ask = np.flatnonzero(hit & ~by_distance)
             if ask.size:
                 inside[ask] = self._particles_in_cells(ask)
             move = bool(self.settings.slide_positions)

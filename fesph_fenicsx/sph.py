@@ -1387,6 +1387,21 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
                     de[a] += sig[a, 2, 2] * D[a, 2, 2] / rho[a]
         return D, Wsp, L, drho, dv, de, bad
 
+    @_nb.njit(cache=True)
+    def _ghost_force_loop(Fr, first, ng, mirror_ghost):  # pragma: no cover
+        """The ghosts' reactions: rows first..first+ng of Fr, then each mirrored ghost's
+        (rows after them) added to its ghost with r reflected, in mirror order (the order of
+        ``np.add.at``, so the same sums to the bit)."""
+        out = np.empty((ng, 2))
+        for g in range(ng):
+            out[g, 0] = Fr[first + g, 0]
+            out[g, 1] = Fr[first + g, 1]
+        for k in range(mirror_ghost.shape[0]):
+            g = mirror_ghost[k]
+            out[g, 0] += -Fr[first + ng + k, 0]
+            out[g, 1] += Fr[first + ng + k, 1]
+        return out
+
     HAVE_NUMBA = True
 except ImportError:  # pragma: no cover
     HAVE_NUMBA = False
@@ -1683,11 +1698,14 @@ def compute_rates(particles: ParticleSet, mode: GeometryMode,
                "finish": t5 - t4, "total": t5 - t0}
     ghost_force = np.zeros((ng, 2))
     if ng and S.Fr is not None:
-        ghost_force = S.Fr[n + nmr:n + nmr + ng].copy()
-        if nmg:  # a mirrored ghost's reaction goes to its ghost, reflected back
-            fm = S.Fr[n + nmr + ng:].copy()
-            fm[:, 0] *= -1.0
-            np.add.at(ghost_force, search.mirror_ghost, fm)
+        if opt.backend == "numba" and HAVE_NUMBA:
+            ghost_force = _ghost_force_loop(S.Fr, n + nmr, ng, search.mirror_ghost)
+        else:
+            ghost_force = S.Fr[n + nmr:n + nmr + ng].copy()
+            if nmg:  # a mirrored ghost's reaction goes to its ghost, reflected back
+                fm = S.Fr[n + nmr + ng:].copy()
+                fm[:, 0] *= -1.0
+                np.add.at(ghost_force, search.mirror_ghost, fm)
     return Rates(D=D, W=Wsp, L=L, drho_dt=drho, dv_dt=dv, de_dt=de, de_visc_dt=S.ev,
                  ghost_force=ghost_force,
                  fallback=bad, n_pairs=n_pairs, n_candidates=search.n_candidates,

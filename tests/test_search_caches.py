@@ -12,6 +12,7 @@ from fesph_fenicsx import Settings, Simulation, constitutive
 from fesph_fenicsx.cases import taylor_scene
 from fesph_fenicsx.conversion import points_in_triangles
 from fesph_fenicsx.interface import (
+    _GHOST_CELL_BITS,
     VerletPairs,
     _cell_h,
     _ghost_fields,
@@ -19,7 +20,10 @@ from fesph_fenicsx.interface import (
     _max_cell_h,
     any_point_within,
     contact_search_radius,
+    fe_ghosts,
     find_contacts,
+    ghost_ids,
+    ghost_owner,
     points_in_active_cells,
     points_in_cells,
     segment_geometry,
@@ -287,22 +291,35 @@ def test_ghost_search_covers_every_cell_in_a_particle_support(skin):
 
 
 def test_ghost_fields_match_the_numpy_reference():
-    """The compiled ghost data (node means, bulk sound speed) equal their NumPy references
-    on a deformed coupled Taylor mesh, and the largest ghost h (for the list's reach) the
-    NumPy h to round-off (LLVM's power may differ from NumPy's in the last bit)."""
+    """The compiled ghost data (the active candidates, node means, bulk sound speed, stress,
+    ids, the factors of eq. 2) equal their NumPy references on a deformed coupled Taylor
+    mesh, fe_ghosts' h the NumPy h to the bit, and the largest ghost h (for the list's reach)
+    the NumPy h to round-off (LLVM's power may differ from NumPy's in the last bit)."""
     sim = Simulation(taylor_scene(MPI.COMM_WORLD, 1),
                      Settings(method="coupled", end_time=12e-6, rest_fraction=None))
     for _ in range(120):
         sim.step()
     fe, hf = sim.fe, sim.settings.h_factor
-    c = np.flatnonzero(fe.active)[::3]
     st, par = fe.state, fe.par
-    xg, vg, mg, rg, cg = _ghost_fields(fe.x, fe.v, fe.cells, c, fe.cell_mass, st.rho, st.p,
-                                       par.rho0, par.c0, par.s, par.gamma0)
+    cand = np.arange(fe.n_cells)[::3]
+    base = fe.comm.rank << _GHOST_CELL_BITS
+    c, xg, vg, mg, rg, cg, sg, pg, qg, ids, h0, ratio = _ghost_fields(
+        fe.x, fe.v, fe.cells, cand, fe.active, fe.cell_mass, st.rho, st.p, st.q, st.sdev,
+        par.rho0, par.c0, par.s, par.gamma0, fe.area0, hf, base)
+    assert np.array_equal(c, cand[fe.active[cand]])
+    assert (~fe.active[cand]).any() and c.size > 0  # some candidates were left out
     assert np.array_equal(xg, fe.node_mean(fe.x, c))
     assert np.array_equal(vg, fe.node_mean(fe.v, c))
     assert np.array_equal(mg, fe.cell_mass[c]) and np.array_equal(rg, st.rho[c])
     assert np.array_equal(cg, constitutive.bulk_sound_speed(st.rho[c], st.p[c], par.take(c)))
+    assert np.array_equal(sg, st.sdev[c]) and np.array_equal(pg, st.p[c])
+    assert np.array_equal(qg, st.q[c]) and np.array_equal(ids, ghost_ids(fe.comm.rank, c))
+    assert np.array_equal(h0, hf * np.sqrt(fe.area0[c]))
+    assert np.array_equal(ratio, par.rho0[c] / st.rho[c])
+    gs = fe_ghosts(fe, cand, hf)
+    mine = ghost_owner(gs.ids)[0] == fe.comm.rank
+    assert np.array_equal(gs.h[mine], _cell_h(fe, c, hf))
+    assert np.array_equal(gs.x[mine], xg) and np.array_equal(gs.sdev[mine], sg)
     act = np.flatnonzero(fe.active)
     np.testing.assert_allclose(
         _max_cell_h(fe.area0, par.rho0, st.rho, fe.active, hf, _inv_nu(fe)),
