@@ -53,9 +53,8 @@ import numpy.typing as npt
 from scipy.spatial import cKDTree
 
 from .constitutive import bulk_sound_speed_point
-from .sph import NU
+from .sph import NU, smoothing_length
 from .sph import GhostSet as _GhostSet
-from .sph import smoothing_length
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -1217,8 +1216,8 @@ def fe_ghosts(fe, cells: IntArray, h_factor: float):
     if c.size:
         # eq. (2) in NumPy's power (LLVM's differs in the last bit): as smoothing_length
         hg = h0 * ratio ** _inv_nu(fe)
-        data = fields[:4] + [hg] + fields[4:]  # x, v, m, rho, h, c, sdev, p, q, ids
-    parts = [data] if fe.comm.size == 1 else allgather(fe.comm, data)
+        data = [*fields[:4], hg, *fields[4:]]  # x, v, m, rho, h, c, sdev, p, q, ids
+    parts = allgather(fe.comm, data)
     parts = [p for p in parts if p is not None]
     if not parts:
         return None
