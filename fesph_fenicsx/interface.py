@@ -709,15 +709,45 @@ class VerletPairs:
                 return self.a, self.b
         self._radius = (1.0 + self.skin) * radius
         if xa.shape[0] and xb.shape[0] and radius > 0.0:
-            m = cKDTree(xa).sparse_distance_matrix(cKDTree(xb), self._radius,
-                                                   output_type="ndarray")
-            self.a, self.b = m["i"].astype(np.int64), m["j"].astype(np.int64)
+            self.a, self.b = pairs_within(np.ascontiguousarray(xa, dtype=np.float64),
+                                          np.ascontiguousarray(xb, dtype=np.float64),
+                                          self._radius)
         else:
             self.a = self.b = np.zeros(0, dtype=np.int64)
         self._xa0, self._xb0 = xa.copy(), xb.copy()
         self._key = key
         self.n_builds += 1
         return self.a, self.b
+
+
+@numba.njit(cache=True)
+def pairs_within(xa, xb, r):  # pragma: no cover
+    """All index pairs (a, b) with |xa[a] − xb[b]| ≤ r: a sweep over ``xa`` sorted by its
+    first coordinate (the pairs of ``cKDTree.sparse_distance_matrix``, ordered by b, then
+    by the a's first coordinate)."""
+    order = np.argsort(xa[:, 0], kind="mergesort")
+    xs = xa[order, 0]
+    r2 = r * r
+    cap = 16 * (xb.shape[0] + 1)
+    pa = np.empty(cap, dtype=np.int64)
+    pb = np.empty(cap, dtype=np.int64)
+    k = 0
+    for b in range(xb.shape[0]):
+        bx, by = xb[b, 0], xb[b, 1]
+        for j in range(np.searchsorted(xs, bx - r), np.searchsorted(xs, bx + r, side="right")):
+            a = order[j]
+            dx, dy = xa[a, 0] - bx, xa[a, 1] - by
+            if dx * dx + dy * dy <= r2:
+                if k == cap:
+                    cap *= 2
+                    pa2 = np.empty(cap, dtype=np.int64)
+                    pb2 = np.empty(cap, dtype=np.int64)
+                    pa2[:k] = pa[:k]
+                    pb2[:k] = pb[:k]
+                    pa, pb = pa2, pb2
+                pa[k], pb[k] = a, b
+                k += 1
+    return pa[:k].copy(), pb[:k].copy()
 
 
 @numba.njit(cache=True)
@@ -958,8 +988,13 @@ class GatheredNodes(NamedTuple):
 
 
 def owned_nodes_among(fe, gids: IntArray) -> IntArray:
-    """Local indices of this rank's owned nodes whose global id is in ``gids``."""
-    return np.flatnonzero(np.isin(fe.global_node[:fe.n_owned_nodes], gids))
+    """Local indices of this rank's owned nodes whose global id is in ``gids`` (sorted)."""
+    g = fe.global_node[:fe.n_owned_nodes]
+    gids = np.asarray(gids, dtype=np.int64)
+    if gids.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    pos = np.minimum(np.searchsorted(gids, g), gids.size - 1)  # gids sorted
+    return np.flatnonzero(gids[pos] == g)
 
 
 def gather_nodes(fe, gids: IntArray, mine: IntArray | None = None) -> GatheredNodes:
@@ -1082,7 +1117,7 @@ class GhostSearch:
             self.cells = np.zeros(0, dtype=np.int64)
             return self.cells
         h_cell = _max_cell_h(fe.area0, fe.par.rho0, fe.state.rho, fe.active, float(h_factor),
-                             _inv_nu(fe)) * (1.0 + 1e-12)  # LLVM's power vs NumPy's h
+                             _inv_nu(fe)) * (1.0 + 1e-12)  # its ulps vs NumPy's h
         reach = support * 0.5 * (float(P.h.max()) + h_cell)
         n0 = self._n_particles
         known = (n0 > 0 and P.n >= n0
@@ -1136,12 +1171,20 @@ def _inv_nu(fe) -> float:
 
 @numba.njit(cache=True)
 def _max_cell_h(area0, rho0, rho, active, h_factor, inv_nu):  # pragma: no cover
-    """The largest ghost h (eq. 2, h₀ = h_factor √A₀) over the active cells, m."""
+    """The largest ghost h (eq. 2, h₀ = h_factor √A₀) over the active cells, m, to a few
+    ulps: h^ν = h₀^ν ρ₀/ρ is monotone in h, so its maximum is taken and the one power
+    comes last (ν = 2 or 3 by multiplication; a power per cell cost more than the rest of
+    the ghost list's reuse test)."""
+    nu = 1.0 / inv_nu
+    cube = abs(nu - 3.0) < 1e-12
+    square = abs(nu - 2.0) < 1e-12
     out = 0.0
     for c in range(area0.shape[0]):
         if active[c]:
-            out = max(out, h_factor * np.sqrt(area0[c]) * (rho0[c] / rho[c]) ** inv_nu)
-    return out
+            t = h_factor * np.sqrt(area0[c])
+            tn = t * t * t if cube else (t * t if square else t ** nu)
+            out = max(out, tn * rho0[c] / rho[c])
+    return out ** inv_nu
 
 
 @numba.njit(cache=True)

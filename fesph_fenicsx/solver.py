@@ -265,7 +265,7 @@ class Simulation:
                 self._all_cells_to_particles()
         self._fe_on = self.comm.allreduce(int(self.fe.active.any())) > 0
         self._last_ghosts = None
-        self.ghost_search = GhostSearch(skin=settings.sph.skin)
+        self.ghost_search = GhostSearch(skin=settings.sph.ghost_skin)
         self._ghost_conversions = -1
         self._de_at_n = np.zeros(0)
         self.f = np.zeros_like(self.fe.x)

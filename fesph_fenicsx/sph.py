@@ -92,6 +92,11 @@ class SPHOptions:
         eps_visc: regulariser of μᵢⱼ, the 0.01 in |xᵢⱼ|² + 0.01 h̄², 1.
         skin: Verlet skin as a fraction of the largest support radius, 1: each point's
             candidates reach κ h + skin·κ·max(h) (see :class:`NeighbourSearch`).
+        ghost_skin: Verlet skin of the coupled method's ghost-cell list
+            (:class:`~fesph_fenicsx.interface.GhostSearch`), fraction of its reach, 1.
+            Only how often the list is rebuilt depends on it, not which cells are ghosts:
+            0.3 rebuilt the 658-cell coupled Taylor run's list 45 times against 119 at 0.1,
+            same results to the bit (benchmarks/MEASUREMENTS.md).
         support: kernel support factor κ (support radius = κh), 1. The cubic B-spline has
             support 2h; κ ≠ 2 rescales it, W(r; κh/2).
         cond_tol: A is replaced by the identity (uncorrected sum) when
@@ -116,6 +121,7 @@ class SPHOptions:
     beta: float = 2.0  # 1
     eps_visc: float = 0.01  # 1
     skin: float = 0.1  # 1, fraction of the support radius
+    ghost_skin: float = 0.3  # 1, fraction of the ghost list's reach
     support: float = 2.0  # 1, support radius / h
     cond_tol: float = 1.0e-2  # 1
     r_min_factor: float = 0.05  # 1, fraction of h
@@ -132,7 +138,7 @@ class SPHOptions:
         if self.backend not in ("numpy", "numba"):
             raise ValueError(
                 f"SPHOptions: field 'backend' must be 'numpy' or 'numba', got {self.backend!r}")
-        for name in ("alpha", "beta", "skin"):
+        for name in ("alpha", "beta", "skin", "ghost_skin"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0.0):
                 raise ValueError(f"SPHOptions: field {name!r} must be finite and >= 0, "

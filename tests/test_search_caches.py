@@ -3,6 +3,8 @@ the compiled cell helpers and the ghost-cell Verlet list (GhostSearch) in a coup
 
 from __future__ import annotations
 
+import types
+
 import numpy as np
 import pytest
 from mpi4py import MPI
@@ -24,6 +26,8 @@ from fesph_fenicsx.interface import (
     find_contacts,
     ghost_ids,
     ghost_owner,
+    owned_nodes_among,
+    pairs_within,
     points_in_active_cells,
     points_in_cells,
     segment_geometry,
@@ -53,6 +57,37 @@ def jiggle(rng, x, step):
 # --------------------------------------------------------------------------------------------
 # VerletPairs
 # --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_pairs_within_equals_the_tree_search(seed):
+    """pairs_within gives the pair set of cKDTree.sparse_distance_matrix (distance <= r),
+    including points at the same first coordinate, duplicates and more pairs than its first
+    buffer holds."""
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(seed)
+    xa = rng.uniform(0.0, 1.0, (300, 2))
+    xa[:40, 0] = 0.5  # a column of equal sort keys
+    xa[40:50] = xa[50:60]  # duplicates
+    xb = rng.uniform(0.0, 1.0, (20, 2))
+    xb[0] = xa[0]
+    for r in (0.0, 0.05, 0.4):
+        a, b = pairs_within(xa, xb, r)
+        m = cKDTree(xa).sparse_distance_matrix(cKDTree(xb), r, output_type="ndarray")
+        want = set(zip(m["i"].tolist(), m["j"].tolist()))
+        if r == 0.0:  # the tree drops zero distances from the sparse matrix; the sweep keeps them
+            want |= {(0, 0)}
+        assert set(zip(a.tolist(), b.tolist())) == want and a.size == len(want)
+
+
+def test_owned_nodes_among_matches_isin():
+    rng = np.random.default_rng(3)
+    g = rng.permutation(200)
+    fe = types.SimpleNamespace(global_node=g, n_owned_nodes=150)
+    for gids in (np.zeros(0, dtype=np.int64), np.array([5]), np.unique(rng.integers(0, 260, 90))):
+        want = np.flatnonzero(np.isin(g[:150], gids))
+        assert np.array_equal(owned_nodes_among(fe, gids), want)
 
 
 def test_verlet_pairs_cover_close_pairs_over_random_moves():
@@ -265,7 +300,7 @@ def cells_in_support(fe, particles, h_factor, support, pairwise=True):
 @pytest.mark.parametrize("skin", [None, 0.005])
 def test_ghost_search_covers_every_cell_in_a_particle_support(skin):
     """In a coupled Taylor run each rank's ghost list holds its cells in any particle support."""
-    sph = SPHOptions() if skin is None else SPHOptions(skin=skin)
+    sph = SPHOptions() if skin is None else SPHOptions(skin=skin, ghost_skin=skin)
     sim = Simulation(taylor_scene(MPI.COMM_WORLD, 1),
                      Settings(method="coupled", end_time=12e-6, rest_fraction=None, sph=sph))
     while sim.particles.n == 0:
@@ -294,7 +329,7 @@ def test_ghost_fields_match_the_numpy_reference():
     """The compiled ghost data (the active candidates, node means, bulk sound speed, stress,
     ids, the factors of eq. 2) equal their NumPy references on a deformed coupled Taylor
     mesh, fe_ghosts' h the NumPy h to the bit, and the largest ghost h (for the list's reach)
-    the NumPy h to round-off (LLVM's power may differ from NumPy's in the last bit)."""
+    the NumPy h to a few ulps (it takes the power once, of the largest h^ν)."""
     sim = Simulation(taylor_scene(MPI.COMM_WORLD, 1),
                      Settings(method="coupled", end_time=12e-6, rest_fraction=None))
     for _ in range(120):
@@ -323,7 +358,7 @@ def test_ghost_fields_match_the_numpy_reference():
     act = np.flatnonzero(fe.active)
     np.testing.assert_allclose(
         _max_cell_h(fe.area0, par.rho0, st.rho, fe.active, hf, _inv_nu(fe)),
-        _cell_h(fe, act, hf).max(), rtol=4e-16)
+        _cell_h(fe, act, hf).max(), rtol=1e-14)  # a few ulps; GhostSearch adds 1e-12
 
 
 # --------------------------------------------------------------------------------------------
