@@ -181,6 +181,26 @@ def _set_geometry_kernel(gx, geo_of_node, x):
         gx[geo_of_node[k], 1] = x[k, 1]
 
 
+@numba.njit(cache=True)
+def _predict_velocity_kernel(v_old, f, inv_mass, dt_avg, fixed_flat, node_active):
+    """v^{n+½} = v^{n−½} − Δt̄ M⁻¹ f (the NumPy expression's operation order), held
+    components and nodes outside the FE system set to 0 (see FESolid.predict_velocity)."""
+    n = v_old.shape[0]
+    v = np.empty((n, 2))
+    for i in range(n):
+        w = dt_avg * inv_mass[i]
+        if node_active[i]:
+            v[i, 0] = v_old[i, 0] - w * f[i, 0]
+            v[i, 1] = v_old[i, 1] - w * f[i, 1]
+        else:
+            v[i, 0] = 0.0
+            v[i, 1] = 0.0
+    flat = v.reshape(-1)
+    for k in range(fixed_flat.shape[0]):
+        flat[fixed_flat[k]] = 0.0
+    return v
+
+
 def _f64(a) -> Array:
     return np.ascontiguousarray(a, dtype=np.float64)
 
@@ -351,6 +371,14 @@ class FESolid:
             _f64(self.x), self.cells, self.orientation, np.ascontiguousarray(self.active),
             _f64(st.rho), _f64(st.p), _f64(par.rho0), _f64(par.c0), _f64(par.s),
             _f64(par.gamma0), _f64(par.G), _f64(trD), float(Cq), float(Cl)))
+
+    def predict_velocity(self, f: Array, dt_avg: float) -> Array:
+        """v^{n+½} = v^{n−½} − Δt̄ M⁻¹ f with the held components at zero, and zero at the
+        nodes that left the FE system (no active cell: they stay where they are, so the
+        deactivated cells around them never collapse; a zero-area cell would give the
+        assembly a singular Jacobian even with zero stress). A new array."""
+        return _predict_velocity_kernel(_f64(self.v), _f64(f), self.inv_mass, float(dt_avg),
+                                        self.fixed_flat, self.node_active)
 
     def set_geometry(self) -> None:
         """Write the node positions into the DOLFINx mesh geometry (in place)."""

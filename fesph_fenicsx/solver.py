@@ -506,13 +506,7 @@ class Simulation:
         fe = self.fe
         with self.timers("velocity"):
             v_old = fe.v
-            v = v_old - (dt_avg * fe.inv_mass)[:, None] * self.f
-            v.reshape(-1)[fe.fixed_flat] = 0.0
-            # Nodes that left the FE system (no active cell, inv_mass 0) stay where they
-            # are, so the deactivated cells around them never collapse (a zero-area cell
-            # would give the assembly a singular Jacobian even with zero stress).
-            if not fe.node_active.all():
-                v[~fe.node_active] = 0.0
+            v = fe.predict_velocity(self.f, dt_avg)
         with self.timers("contact"):
             self.booked["contact"] += self._wall_constraint(fe.x, v_old, v, fe.mass, dt,
                                                             n_owned=fe.n_owned_nodes)
