@@ -342,7 +342,8 @@ def test_ghost_fields_match_the_numpy_reference():
         fe.x, fe.v, fe.cells, cand, fe.active, fe.cell_mass, st.rho, st.p, st.q, st.sdev,
         par.rho0, par.c0, par.s, par.gamma0, fe.area0, hf, base)
     assert np.array_equal(c, cand[fe.active[cand]])
-    assert (~fe.active[cand]).any() and c.size > 0  # some candidates were left out
+    assert c.size > 0  # and on some rank some candidates were left out:
+    assert sim.comm.allreduce(int((~fe.active[cand]).any())) > 0
     assert np.array_equal(xg, fe.node_mean(fe.x, c))
     assert np.array_equal(vg, fe.node_mean(fe.v, c))
     assert np.array_equal(mg, fe.cell_mass[c]) and np.array_equal(rg, st.rho[c])
