@@ -453,8 +453,8 @@ def update(state: PointState, rho_new: Array, D: Array, W: Array, dt: float,
     fl = _NO_FAILED if failed is None else np.ascontiguousarray(failed, dtype=np.bool_)
     bad = _update_kernel(state.rho, state.e, state.p, state.sdev, state.eps_p, state.q,
                          rho_new, _f64(D), _f64(W), float(dt), q, fl,
-                         _f64(par.rho0), _f64(par.c0), _f64(par.s), _f64(par.gamma0),
-                         _f64(par.G), _f64(par.Y0))
+                         par.rho0, par.c0, par.s, par.gamma0,
+                         par.G, par.Y0)
     if bad >= 0:
         check_compression(rho_new, par)  # raises the EOSLimitError for point `bad`
         raise AssertionError("unreachable: the kernel and check_compression disagree")

@@ -356,7 +356,7 @@ class FESolid:
         return _density_viscosity_kernel(
             _f64(x_new), self.cells, self.orientation, self.axisymmetric,
             np.ascontiguousarray(self.active), self.cell_mass, _f64(st.rho), _f64(st.p),
-            _f64(par.rho0), _f64(par.c0), _f64(par.s), _f64(par.gamma0), _f64(trD),
+            par.rho0, par.c0, par.s, par.gamma0, _f64(trD),
             float(Cq), float(Cl))
 
     def stable_time_step(self, trD: Array, Cq: float, Cl: float) -> float:
@@ -369,8 +369,8 @@ class FESolid:
         st, par = self.state, self.par
         return float(_stable_time_step_kernel(
             _f64(self.x), self.cells, self.orientation, np.ascontiguousarray(self.active),
-            _f64(st.rho), _f64(st.p), _f64(par.rho0), _f64(par.c0), _f64(par.s),
-            _f64(par.gamma0), _f64(par.G), _f64(trD), float(Cq), float(Cl)))
+            _f64(st.rho), _f64(st.p), par.rho0, par.c0, par.s,
+            par.gamma0, par.G, _f64(trD), float(Cq), float(Cl)))
 
     def predict_velocity(self, f: Array, dt_avg: float) -> Array:
         """v^{n+½} = v^{n−½} − Δt̄ M⁻¹ f with the held components at zero, and zero at the

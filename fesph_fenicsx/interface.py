@@ -385,19 +385,15 @@ def _particle_contacts(ps, ks, px, s2, shifted, reach, R, xi_tol):  # pragma: no
     best_k, _, best_d = _best_contacts(ps, ks, px, s2, shifted, dmax, xi_tol,
                                        np.full(px.shape[0], -1, dtype=np.int64))
     any_hit = False
+    ask = np.empty(best_k.shape[0], dtype=np.int64)
     k = 0
     for i in range(best_k.shape[0]):
         if best_k[i] >= 0:
             any_hit = True
             if not ((best_d[i] - R <= 0.0) and (best_d[i] >= R - reach[i])):
+                ask[k] = i
                 k += 1
-    ask = np.empty(k, dtype=np.int64)
-    k = 0
-    for i in range(best_k.shape[0]):
-        if best_k[i] >= 0 and not ((best_d[i] - R <= 0.0) and (best_d[i] >= R - reach[i])):
-            ask[k] = i
-            k += 1
-    return best_k, best_d, any_hit, ask
+    return best_k, best_d, any_hit, ask[:k].copy()
 
 
 @numba.njit(cache=True)
@@ -722,9 +718,8 @@ class VerletPairs:
 
 @numba.njit(cache=True)
 def pairs_within(xa, xb, r):  # pragma: no cover
-    """All index pairs (a, b) with |xa[a] − xb[b]| ≤ r: a sweep over ``xa`` sorted by its
-    first coordinate (the pairs of ``cKDTree.sparse_distance_matrix``, ordered by b, then
-    by the a's first coordinate)."""
+    """All index pairs (a, b) with |xa[a] − xb[b]| ≤ r, ordered by b, then by xa's first
+    coordinate: a sweep over ``xa`` sorted by that coordinate."""
     order = np.argsort(xa[:, 0], kind="mergesort")
     xs = xa[order, 0]
     r2 = r * r
@@ -987,14 +982,20 @@ class GatheredNodes(NamedTuple):
     m: Array
 
 
+def _sorted_lookup(ids: IntArray, query: IntArray) -> tuple[IntArray, npt.NDArray[np.bool_]]:
+    """(position in ``ids``, found) of each query id; ``ids`` sorted (positions of ids not
+    found are clipped into range, not meaningful)."""
+    if ids.size == 0:
+        return np.zeros(query.shape, dtype=np.int64), np.zeros(query.shape, dtype=bool)
+    pos = np.minimum(np.searchsorted(ids, query), ids.size - 1)
+    return pos, ids[pos] == query
+
+
 def owned_nodes_among(fe, gids: IntArray) -> IntArray:
-    """Local indices of this rank's owned nodes whose global id is in ``gids`` (sorted)."""
-    g = fe.global_node[:fe.n_owned_nodes]
-    gids = np.asarray(gids, dtype=np.int64)
-    if gids.size == 0:
-        return np.zeros(0, dtype=np.int64)
-    pos = np.minimum(np.searchsorted(gids, g), gids.size - 1)  # gids sorted
-    return np.flatnonzero(gids[pos] == g)
+    """Local indices of this rank's owned nodes whose global id is in ``gids``, which must
+    be sorted and unique (e.g. from ``np.unique``)."""
+    return np.flatnonzero(_sorted_lookup(np.asarray(gids, dtype=np.int64),
+                                         fe.global_node[:fe.n_owned_nodes])[1])
 
 
 def gather_nodes(fe, gids: IntArray, mine: IntArray | None = None) -> GatheredNodes:
@@ -1013,12 +1014,7 @@ def gather_nodes(fe, gids: IntArray, mine: IntArray | None = None) -> GatheredNo
 def scatter_nodes(fe, nodes: GatheredNodes, x: Array, v: Array) -> None:
     """Write gathered node positions and velocities back into the rank's local nodes
     (owned and ghost copies alike, so every rank holds the same values)."""
-    pos = np.searchsorted(nodes.gid, fe.global_node)
-    pos = np.minimum(pos, max(nodes.gid.size - 1, 0))
-    hit = nodes.gid.size > 0
-    if not hit:
-        return
-    here = nodes.gid[pos] == fe.global_node
+    pos, here = _sorted_lookup(nodes.gid, fe.global_node)
     fe.x[here] = x[pos[here]]
     fe.v[here] = v[pos[here]]
 
@@ -1036,8 +1032,7 @@ class NodeExchange:
         self.order = np.argsort(g)
         if not np.array_equal(g[self.order], self.gid):
             raise ValueError("NodeExchange: the owners of the nodes do not cover gids")
-        pos = np.minimum(np.searchsorted(self.gid, fe.global_node), max(self.gid.size - 1, 0))
-        here = (self.gid[pos] == fe.global_node) if self.gid.size else np.zeros(0, bool)
+        pos, here = _sorted_lookup(self.gid, fe.global_node)
         self.local = np.flatnonzero(here)  # local nodes (owned and ghost) among gids
         self.pos = pos[self.local]  # ... and their rows in the gathered arrays
 
@@ -1095,7 +1090,7 @@ class GhostSearch:
     collective part.
     """
 
-    def __init__(self, skin: float = 0.1):
+    def __init__(self, skin: float = 0.3):
         if not skin >= 0.0:
             raise ValueError(f"GhostSearch: 'skin' must be >= 0, got {skin!r}")
         self.skin = float(skin)
@@ -1117,7 +1112,7 @@ class GhostSearch:
             self.cells = np.zeros(0, dtype=np.int64)
             return self.cells
         h_cell = _max_cell_h(fe.area0, fe.par.rho0, fe.state.rho, fe.active, float(h_factor),
-                             _inv_nu(fe)) * (1.0 + 1e-12)  # its ulps vs NumPy's h
+                             NU[fe.scene.mode]) * (1.0 + 1e-12)  # its ulps vs NumPy's h
         reach = support * 0.5 * (float(P.h.max()) + h_cell)
         n0 = self._n_particles
         known = (n0 > 0 and P.n >= n0
@@ -1133,9 +1128,7 @@ class GhostSearch:
         act = np.flatnonzero(fe.active)
         self._radius = (1.0 + self.skin) * reach
         xc = fe.node_mean(fe.x, act)
-        d, _ = cKDTree(P.x).query(xc, distance_upper_bound=self._radius)
-        near = np.isfinite(d)
-        self.cells = act[near]
+        self.cells = act[any_point_within(xc, np.ascontiguousarray(P.x), self._radius)]
         self._xn0 = fe.x.copy()
         self._xp0 = P.x.copy()
         self._n_particles = P.n
@@ -1164,36 +1157,27 @@ class GhostSearch:
         return max(_max_displacement(P.x, self._xp0), _max_displacement(fe.x, self._xn0))
 
 
-def _inv_nu(fe) -> float:
-    """1/ν of eq. (2) for the scene's mode."""
-    return 1.0 / NU[fe.scene.mode]
-
-
 @numba.njit(cache=True)
-def _max_cell_h(area0, rho0, rho, active, h_factor, inv_nu):  # pragma: no cover
-    """The largest ghost h (eq. 2, h₀ = h_factor √A₀) over the active cells, m, to a few
-    ulps: h^ν = h₀^ν ρ₀/ρ is monotone in h, so its maximum is taken and the one power
-    comes last (ν = 2 or 3 by multiplication; a power per cell cost more than the rest of
-    the ghost list's reuse test)."""
-    nu = 1.0 / inv_nu
-    cube = abs(nu - 3.0) < 1e-12
-    square = abs(nu - 2.0) < 1e-12
+def _max_cell_h(area0, rho0, rho, active, h_factor, nu):  # pragma: no cover
+    """The largest ghost h (eq. 2, h₀ = h_factor √A₀, ν = 2 or 3) over the active cells, m,
+    to a few ulps: h^ν = h₀^ν ρ₀/ρ is monotone in h, so its maximum is taken and the one
+    power comes last (a power per cell cost more than the rest of the ghost list's reuse
+    test)."""
     out = 0.0
     for c in range(area0.shape[0]):
         if active[c]:
             t = h_factor * np.sqrt(area0[c])
-            tn = t * t * t if cube else (t * t if square else t ** nu)
+            tn = t * t * t if nu == 3.0 else t * t
             out = max(out, tn * rho0[c] / rho[c])
-    return out ** inv_nu
+    return out ** (1.0 / nu)
 
 
 @numba.njit(cache=True)
-def _ghost_fields(x, v, cells, cand, active, cell_mass, rho, p, q, sdev, rho0, c0, s, gamma0,
-                  area0, h_factor, id_base):  # pragma: no cover
+def _ghost_fields(x, v, cells, cand, active, cell_mass, rho, p, q, sdev, rho0, c0, s,
+                  gamma0):  # pragma: no cover
     """The active cells of ``cand`` (in that order) as ghost particles, in one pass: their
-    index, node-mean position and velocity, mass, density, bulk sound speed, deviator,
-    p, q and id, and the two factors of eq. (2), h₀ = h_factor √A₀ and ρ₀/ρ (the power is
-    left to the caller, see :func:`fe_ghosts`)."""
+    index, node-mean position and velocity, mass, density, bulk sound speed, deviator, p
+    and q (h and the ids are the caller's, see :func:`fe_ghosts`)."""
     k = 0
     for i in range(cand.shape[0]):
         if active[cand[i]]:
@@ -1207,9 +1191,6 @@ def _ghost_fields(x, v, cells, cand, active, cell_mass, rho, p, q, sdev, rho0, c
     sg = np.empty((k, 3, 3))
     pg = np.empty(k)
     qg = np.empty(k)
-    ids = np.empty(k, dtype=np.int64)
-    h0 = np.empty(k)
-    ratio = np.empty(k)
     i = 0
     for n in range(cand.shape[0]):
         e = cand[n]
@@ -1228,16 +1209,13 @@ def _ghost_fields(x, v, cells, cand, active, cell_mass, rho, p, q, sdev, rho0, c
                 sg[i, r, t] = sdev[e, r, t]
         pg[i] = p[e]
         qg[i] = q[e]
-        ids[i] = id_base + e
-        h0[i] = h_factor * np.sqrt(area0[e])
-        ratio[i] = rho0[e] / rho[e]
         i += 1
-    return c, xg, vg, mg, rg, cg, sg, pg, qg, ids, h0, ratio
+    return c, xg, vg, mg, rg, cg, sg, pg, qg
 
 
 def _cell_h(fe, c: IntArray, h_factor: float) -> Array:
-    """h of cells ``c`` as ghosts: eq. (2) with h₀ = h_factor √A₀ (NumPy; the reference of
-    :func:`_max_cell_h` and :func:`_ghost_fields`)."""
+    """h of cells ``c`` as ghosts: eq. (2) with h₀ = h_factor √A₀, in NumPy's power (LLVM's
+    differs in the last bit for some values); the reference of :func:`_max_cell_h`."""
     return smoothing_length(h_factor * np.sqrt(fe.area0[c]), fe.par.rho0[c], fe.state.rho[c],
                             fe.scene.mode)
 
@@ -1251,17 +1229,14 @@ def fe_ghosts(fe, cells: IntArray, h_factor: float):
     has ghosts.
     """
     st, par = fe.state, fe.par
-    c, *fields, h0, ratio = _ghost_fields(
+    c, xg, vg, mg, rg, cg, sg, pg, qg = _ghost_fields(
         fe.x, fe.v, fe.cells, cells, fe.active, fe.cell_mass, st.rho, st.p, st.q, st.sdev,
-        par.rho0, par.c0, par.s, par.gamma0, fe.area0, float(h_factor),
-        int(fe.comm.rank) << _GHOST_CELL_BITS)
+        par.rho0, par.c0, par.s, par.gamma0)
     data = None
     if c.size:
-        # eq. (2) in NumPy's power (LLVM's differs in the last bit): as smoothing_length
-        hg = h0 * ratio ** _inv_nu(fe)
-        data = [*fields[:4], hg, *fields[4:]]  # x, v, m, rho, h, c, sdev, p, q, ids
-    parts = allgather(fe.comm, data)
-    parts = [p for p in parts if p is not None]
+        data = (xg, vg, mg, rg, _cell_h(fe, c, h_factor), cg, sg, pg, qg,
+                ghost_ids(fe.comm.rank, c))
+    parts = [p for p in allgather(fe.comm, data) if p is not None]
     if not parts:
         return None
     cat = parts[0] if len(parts) == 1 else [np.concatenate([p[k] for p in parts])

@@ -38,7 +38,6 @@ from .interface import (
     contact_search_radius,
     fe_ghosts,
     find_contacts,
-    gather_nodes,
     ghost_reaction,
     owned_nodes_among,
     points_in_active_cells,
@@ -215,7 +214,6 @@ class Simulation:
             float(self.fe.area0.min(initial=math.inf)), op=MPI.MIN))
         self._segments = None
         self._segments_version = 0
-        self._exchange, self._exchange_version = None, -1  # node maps of the slide surface
         self._boundary_cache: dict[bool, tuple] = {}
         self._boundary: BoundaryTracker | None = None  # built on first use
         # Slide lines between FE bodies (ALGORITHM.md §5.2): only with two bodies or more.
@@ -370,8 +368,8 @@ class Simulation:
         if out[2] < 0:
             self._raise_collective()
         # The two stable steps (s, with the Courant number; inf without cells/particles).
-        self.dt_limits = {"fe": s.cfl * out[0] if out[0] < 1e300 else math.inf,
-                          "particles": s.cfl * out[1] if out[1] < 1e300 else math.inf}
+        self.dt_limits = {k: s.cfl * out[i] if out[i] < 1e300 else math.inf
+                          for i, k in enumerate(("fe", "particles"))}
         dt = s.cfl * min(out[0], out[1])
         if self.n == 0:
             self._dt0 = dt
@@ -615,19 +613,24 @@ class Simulation:
 
     def _surface_segments(self):
         """Collective. The FE surface for the slide lines, kept until the surface changes:
-        the sorted global ids of its nodes, this rank's owned ones among them, and the
-        segments as indices into the gathered nodes. In axisymmetric mode segments on the
-        symmetry axis are left out (its nodes stay on it: v_r = 0)."""
+        the sorted global ids of its nodes, their :class:`NodeExchange` (this rank's owned
+        ones among them and the index maps) and the segments as indices into the gathered
+        nodes. In axisymmetric mode segments on the symmetry axis are left out (its nodes
+        stay on it: v_r = 0)."""
         fe = self.fe
         seg_gid = self._boundary_segment_gids(alive_only=False)
         gids = np.unique(seg_gid)
-        mine = owned_nodes_among(fe, gids)
-        seg = np.searchsorted(gids, seg_gid).reshape(-1, 2)
-        if self.mode == "axisymmetric" and seg.shape[0]:
-            x = gather_nodes(fe, gids, mine).x
-            on_axis = np.abs(x[:, 0]) <= self._wall_tol
-            seg = seg[~(on_axis[seg[:, 0]] & on_axis[seg[:, 1]])]
-        return gids, mine, seg
+        exchange = NodeExchange(fe, gids, owned_nodes_among(fe, gids))
+        seg = self._off_axis(np.searchsorted(gids, seg_gid).reshape(-1, 2), exchange)
+        return gids, exchange, seg
+
+    def _off_axis(self, seg: np.ndarray, exchange: NodeExchange) -> np.ndarray:
+        """Collective. The segments (indices into ``exchange``'s nodes) without those on the
+        symmetry axis in axisymmetric mode (their nodes stay on it: v_r = 0)."""
+        if self.mode != "axisymmetric" or seg.shape[0] == 0:
+            return seg
+        on_axis = np.abs(exchange.gather(self.fe).x[:, 0]) <= self._wall_tol
+        return seg[~(on_axis[seg[:, 0]] & on_axis[seg[:, 1]])]
 
     def _boundary_segment_gids(self, alive_only: bool) -> np.ndarray:
         """Collective. The boundary segments of the active cells, or of the active
@@ -701,13 +704,10 @@ class Simulation:
             if self._segments is None:  # the FE surface changed (conversion, erosion)
                 self._segments = self._surface_segments()
                 self._segments_version += 1
-            gids, mine, seg = self._segments
+            gids, exchange, seg = self._segments
             if seg.shape[0] == 0:
                 return
-            if self._exchange is None or self._exchange_version != self._segments_version:
-                self._exchange = NodeExchange(fe, gids, mine)
-                self._exchange_version = self._segments_version
-            nodes = self._exchange.gather(fe)
+            nodes = exchange.gather(fe)
             reach = self.particle_radius()
             R = float(reach.max())
             # Segments pushed out by the largest radius (each with its own two nodes).
@@ -749,7 +749,7 @@ class Simulation:
                                  f"movable point; pairs 0..{k - 1} were applied")
             if sl.size == 0:
                 return
-            self._exchange.scatter(fe, nodes.x, nodes.v)
+            exchange.scatter(fe, nodes.x, nodes.v)
             fe.v[fe.fixed] = 0.0
             self.booked_particles["slide_line"] += float(energy.sum())
             self.slide_line_pairs += int(sl.size)
@@ -773,7 +773,8 @@ class Simulation:
         seg_gid = self._boundary_segment_gids(alive_only=True)
         gids = np.unique(seg_gid)
         mine = owned_nodes_among(fe, gids)
-        seg = np.searchsorted(gids, seg_gid).reshape(-1, 2)
+        exchange = NodeExchange(fe, gids, mine)
+        seg = self._off_axis(np.searchsorted(gids, seg_gid).reshape(-1, 2), exchange)
         parts = self.comm.allgather((fe.global_node[mine], self._node_body[mine],
                                      fe.input_node[mine]))
         g = np.concatenate([p[0] for p in parts]).astype(np.int64)
@@ -782,10 +783,6 @@ class Simulation:
         body[pos] = np.concatenate([p[1] for p in parts])
         order_key = np.empty(gids.size, dtype=np.int64)
         order_key[pos] = np.concatenate([p[2] for p in parts])
-        if self.mode == "axisymmetric" and seg.shape[0]:
-            x = gather_nodes(fe, gids, mine).x
-            on_axis = np.abs(x[:, 0]) <= self._wall_tol
-            seg = seg[~(on_axis[seg[:, 0]] & on_axis[seg[:, 1]])]
         # The pairs are corrected one after the other (a Gauss–Seidel sweep), so their order
         # matters: order slaves and segments by the input mesh's node numbers, which do not
         # depend on the partition (DOLFINx's global numbers do).
@@ -799,7 +796,7 @@ class Simulation:
             slaves = slaves[np.argsort(order_key[slaves], kind="stable")]
             passes += [(int(a), int(b), slaves, seg[seg_body == b])
                        for b in np.unique(seg_body) if b != a]
-        self._body_surface = (gids, seg, passes, NodeExchange(fe, gids, mine))
+        self._body_surface = (gids, seg, passes, exchange)
         self._body_surface_key = key
         return self._body_surface
 

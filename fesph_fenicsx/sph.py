@@ -6,7 +6,8 @@ What is here:
   FE cells can be converted into particles during a run (paper §3.1) without reallocating
   every step. Every field is exposed as a view of the first ``n`` rows.
 - :func:`kernel_W`, :func:`kernel_gradW`: the 2D cubic B-spline, support 2h.
-- :class:`NeighbourSearch`: ``scipy.spatial.cKDTree`` candidate pairs with a Verlet skin over
+- :class:`NeighbourSearch`: candidate pairs with a Verlet skin from a compiled cell grid
+  (``scipy.spatial.cKDTree`` for sparse clouds and the NumPy backend) over
   an *extended* point set = real particles + mirrors across r = 0 (axisymmetric) + ghost
   points (active FE cells, ALGORITHM.md §5.1) + mirrors of ghosts. A pair is kept only if at
   least one side is a real particle; ghosts and mirrors take part in the sums of real
@@ -23,7 +24,8 @@ particle is a ring: ``m`` is the ring mass (it includes 2πr) and the 2D sums us
 volume V = m/(2π r ρ) and planar mass m' = ρ V = m/(2π r); in plane strain m is the mass per
 unit thickness and V = m/ρ.
 
-Performance, measured (2-core container, numpy 1.24, numba 0.56, scipy 1.10) on a jittered
+Performance, measured when the list was built by ``cKDTree`` (the grid builds it faster,
+benchmarks/MEASUREMENTS.md; 2-core container, numpy 1.24, numba 0.56, scipy 1.10) on a jittered
 square lattice, h = 1.3 × spacing, ≈ 11 candidate and ≈ 10 active pairs per particle; µs per
 particle per call, mean of 20 calls, symmetric / corrected momentum form::
 

@@ -411,6 +411,7 @@ def test_particle_slide_pass_equals_search_then_correction(seed, move_positions)
     from fesph_fenicsx.interface import (
         XI_TOL_DEFAULT,
         _best_contacts,
+        _particle_contacts,
         _particle_slide_kernel,
         shifted_segments,
     )
@@ -455,8 +456,14 @@ def test_particle_slide_pass_equals_search_then_correction(seed, move_positions)
         x_ref[sl] = xs + off
     # compiled pass, with the candidates of all pairs
     ps_, ks_ = np.repeat(np.arange(n), ns), np.tile(np.arange(ns), n)
-    best_k, _, best_d = _best_contacts(ps_, ks_, px, s2, shifted, np.full(ns, 2.0 * R),
-                                       XI_TOL_DEFAULT, np.full(n, -1, np.int64))
+    best_k, best_d, any_hit, ask = _particle_contacts(ps_, ks_, px, s2, shifted, reach, R,
+                                                      XI_TOL_DEFAULT)
+    ref_k, _, ref_d = _best_contacts(ps_, ks_, px, s2, shifted, np.full(ns, 2.0 * R),
+                                     XI_TOL_DEFAULT, np.full(n, -1, np.int64))
+    assert np.array_equal(best_k, ref_k) and np.array_equal(best_d, ref_d)
+    hit = ref_k >= 0
+    assert any_hit == hit.any()
+    assert np.array_equal(ask, np.flatnonzero(hit & ~((ref_d - R <= 0.0) & (ref_d >= R - reach))))
     px2, pv2, xn2, vn2 = px.copy(), pv.copy(), xn.copy(), vn.copy()
     status, sl2, sg2, e2 = _particle_slide_kernel(px2, pv2, pm, reach, R, best_k, best_d,
                                                   inside, wall_p, wall_n, xn2, vn2, mn, seg,

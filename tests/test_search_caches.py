@@ -14,11 +14,9 @@ from fesph_fenicsx import Settings, Simulation, constitutive
 from fesph_fenicsx.cases import taylor_scene
 from fesph_fenicsx.conversion import points_in_triangles
 from fesph_fenicsx.interface import (
-    _GHOST_CELL_BITS,
     VerletPairs,
     _cell_h,
     _ghost_fields,
-    _inv_nu,
     _max_cell_h,
     any_point_within,
     contact_search_radius,
@@ -32,7 +30,7 @@ from fesph_fenicsx.interface import (
     points_in_cells,
     segment_geometry,
 )
-from fesph_fenicsx.sph import SPHOptions
+from fesph_fenicsx.sph import NU, SPHOptions
 
 SEED = 20240611
 
@@ -76,8 +74,6 @@ def test_pairs_within_equals_the_tree_search(seed):
         a, b = pairs_within(xa, xb, r)
         m = cKDTree(xa).sparse_distance_matrix(cKDTree(xb), r, output_type="ndarray")
         want = set(zip(m["i"].tolist(), m["j"].tolist()))
-        if r == 0.0:  # the tree drops zero distances from the sparse matrix; the sweep keeps them
-            want |= {(0, 0)}
         assert set(zip(a.tolist(), b.tolist())) == want and a.size == len(want)
 
 
@@ -326,9 +322,9 @@ def test_ghost_search_covers_every_cell_in_a_particle_support(skin):
 
 
 def test_ghost_fields_match_the_numpy_reference():
-    """The compiled ghost data (the active candidates, node means, bulk sound speed, stress,
-    ids, the factors of eq. 2) equal their NumPy references on a deformed coupled Taylor
-    mesh, fe_ghosts' h the NumPy h to the bit, and the largest ghost h (for the list's reach)
+    """The compiled ghost data (the active candidates, node means, bulk sound speed, stress)
+    equal their NumPy references on a deformed coupled Taylor mesh, fe_ghosts' h and ids
+    those of _cell_h and ghost_ids, and the largest ghost h (for the list's reach)
     the NumPy h to a few ulps (it takes the power once, of the largest h^ν)."""
     sim = Simulation(taylor_scene(MPI.COMM_WORLD, 1),
                      Settings(method="coupled", end_time=12e-6, rest_fraction=None))
@@ -337,10 +333,9 @@ def test_ghost_fields_match_the_numpy_reference():
     fe, hf = sim.fe, sim.settings.h_factor
     st, par = fe.state, fe.par
     cand = np.arange(fe.n_cells)[::3]
-    base = fe.comm.rank << _GHOST_CELL_BITS
-    c, xg, vg, mg, rg, cg, sg, pg, qg, ids, h0, ratio = _ghost_fields(
+    c, xg, vg, mg, rg, cg, sg, pg, qg = _ghost_fields(
         fe.x, fe.v, fe.cells, cand, fe.active, fe.cell_mass, st.rho, st.p, st.q, st.sdev,
-        par.rho0, par.c0, par.s, par.gamma0, fe.area0, hf, base)
+        par.rho0, par.c0, par.s, par.gamma0)
     assert np.array_equal(c, cand[fe.active[cand]])
     assert c.size > 0  # and on some rank some candidates were left out:
     assert sim.comm.allreduce(int((~fe.active[cand]).any())) > 0
@@ -349,16 +344,15 @@ def test_ghost_fields_match_the_numpy_reference():
     assert np.array_equal(mg, fe.cell_mass[c]) and np.array_equal(rg, st.rho[c])
     assert np.array_equal(cg, constitutive.bulk_sound_speed(st.rho[c], st.p[c], par.take(c)))
     assert np.array_equal(sg, st.sdev[c]) and np.array_equal(pg, st.p[c])
-    assert np.array_equal(qg, st.q[c]) and np.array_equal(ids, ghost_ids(fe.comm.rank, c))
-    assert np.array_equal(h0, hf * np.sqrt(fe.area0[c]))
-    assert np.array_equal(ratio, par.rho0[c] / st.rho[c])
+    assert np.array_equal(qg, st.q[c])
     gs = fe_ghosts(fe, cand, hf)
     mine = ghost_owner(gs.ids)[0] == fe.comm.rank
+    assert np.array_equal(gs.ids[mine], ghost_ids(fe.comm.rank, c))
     assert np.array_equal(gs.h[mine], _cell_h(fe, c, hf))
     assert np.array_equal(gs.x[mine], xg) and np.array_equal(gs.sdev[mine], sg)
     act = np.flatnonzero(fe.active)
     np.testing.assert_allclose(
-        _max_cell_h(fe.area0, par.rho0, st.rho, fe.active, hf, _inv_nu(fe)),
+        _max_cell_h(fe.area0, par.rho0, st.rho, fe.active, hf, NU[fe.scene.mode]),
         _cell_h(fe, act, hf).max(), rtol=1e-14)  # a few ulps; GhostSearch adds 1e-12
 
 
