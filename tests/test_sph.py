@@ -44,14 +44,21 @@ def make_block(mode: str, nx: int = 12, ny: int = 10, jitter: float = 0.25, seed
     return ps
 
 
+def append_from(ps: sph.ParticleSet, pool: sph.ParticleSet, src, dx=None) -> None:
+    """Append copies of ``pool``'s particles ``src`` to ``ps`` (positions moved by ``dx``)."""
+    x = pool.x[src] if dx is None else pool.x[src] + dx
+    ps.append(m=pool.m[src], rho=pool.rho[src], rho0=pool.rho0[src], x=x, v=pool.v[src],
+              h=pool.h[src], h0=pool.h0[src], sdev=pool.sdev[src], p=pool.p[src],
+              q=pool.q[src], c=pool.c[src])
+
+
 def split_block(ps: sph.ParticleSet, cut: float = 5 * DX):
     """The block's particles below y = cut as real particles, the others as ghosts:
     (indices of the real ones, the real ParticleSet, the GhostSet)."""
     real = ps.x[:, 1] < cut
     sl, gi = np.flatnonzero(real), np.flatnonzero(~real)
     sub = sph.ParticleSet()
-    sub.append(m=ps.m[sl], rho=ps.rho[sl], rho0=ps.rho0[sl], x=ps.x[sl], v=ps.v[sl],
-               h=ps.h[sl], h0=ps.h0[sl], sdev=ps.sdev[sl], p=ps.p[sl], q=ps.q[sl], c=ps.c[sl])
+    append_from(sub, ps, sl)
     ghosts = sph.GhostSet(x=ps.x[gi], v=ps.v[gi], m=ps.m[gi], rho=ps.rho[gi], h=ps.h[gi],
                           c=ps.c[gi], sdev=ps.sdev[gi], p=ps.p[gi], q=ps.q[gi], ids=gi)
     return sl, sub, ghosts
@@ -326,9 +333,7 @@ def test_neighbour_list_follows_appends_without_ghosts(mode):
     sph.compute_rates(ps, mode, opt, None, kept)
     for k in range(3):
         src = np.array([2 * k, 2 * k + 1])
-        ps.append(m=pool.m[src], rho=pool.rho[src], rho0=pool.rho0[src], x=pool.x[src],
-                  v=pool.v[src], h=pool.h[src], h0=pool.h0[src], sdev=pool.sdev[src],
-                  p=pool.p[src], q=pool.q[src], c=pool.c[src])
+        append_from(ps, pool, src)
         a = sph.compute_rates(ps, mode, opt, None, kept)
         b = sph.compute_rates(ps, mode, opt, None, sph.NeighbourSearch(support=2.0, skin=0.2))
         for name in ("D", "dv_dt", "de_dt"):
@@ -375,9 +380,7 @@ def test_pair_work_split_over_ranks_gives_the_rates_of_one_rank(mode):
     for step in range(12):
         if step % 4 == 3:
             src = rng.choice(np.flatnonzero(on), 2, replace=False)
-            ps.append(m=pool.m[src], rho=pool.rho[src], rho0=pool.rho0[src], x=pool.x[src],
-                      v=pool.v[src], h=pool.h[src], h0=pool.h0[src], sdev=pool.sdev[src],
-                      p=pool.p[src], q=pool.q[src], c=pool.c[src])
+            append_from(ps, pool, src)
             on[src] = False
         g = np.flatnonzero(on)
         ghosts = sph.GhostSet(x=pool.x[g], v=pool.v[g], m=pool.m[g], rho=pool.rho[g],
@@ -417,10 +420,7 @@ def test_neighbour_list_follows_appended_particles_and_changing_ghosts(mode):
         if step and step % 3 == 0:  # a "conversion": new particles and a new ghost set
             k = int(rng.integers(1, 4))
             src = rng.choice(pool.n, k, replace=False)
-            ps.append(m=pool.m[src], rho=pool.rho[src], rho0=pool.rho0[src],
-                      x=pool.x[src] + rng.normal(0.0, 0.05 * DX, (k, 2)), v=pool.v[src],
-                      h=pool.h[src], h0=pool.h0[src], sdev=pool.sdev[src], p=pool.p[src],
-                      q=pool.q[src], c=pool.c[src])
+            append_from(ps, pool, src, rng.normal(0.0, 0.05 * DX, (k, 2)))
             on[src] = False
             flip = rng.uniform(size=pool.n) < 0.08
             on ^= flip
