@@ -957,6 +957,12 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
         same order). Returns the number of active pairs."""
         norm = 10.0 / (7.0 * np.pi)
         n_active = 0
+        # σ/ρ² per point once (the same divisions the pairs made, so the same bits)
+        sr = np.empty((se.shape[0], 3))
+        for p in range(se.shape[0]):
+            rp2 = rhoe[p] * rhoe[p]
+            for c in range(3):
+                sr[p, c] = se[p, c] / rp2
         for k in range(pi.shape[0]):
             a = pi[k]
             b = pj[k]
@@ -1017,11 +1023,9 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
                 mu = hk * vx / (r2 + eps * hk * hk)
                 Pi = (-alpha * 0.5 * (ce[a] + ce[b]) * mu + beta * mu * mu) / (
                     0.5 * (rhoe[a] + rhoe[b]))
-            ra2 = rhoe[a] * rhoe[a]
-            rb2 = rhoe[b] * rhoe[b]
-            T0 = se[a, 0] / ra2 + se[b, 0] / rb2
-            T1 = se[a, 1] / ra2 + se[b, 1] / rb2
-            T2 = se[a, 2] / ra2 + se[b, 2] / rb2
+            T0 = sr[a, 0] + sr[b, 0]
+            T1 = sr[a, 1] + sr[b, 1]
+            T2 = sr[a, 2] + sr[b, 2]
             if wq0 > 0.0:
                 if q < 1.0:
                     ws = 1.0 - 1.5 * q * q + 0.75 * q * q * q
