@@ -719,30 +719,28 @@ class VerletPairs:
 @numba.njit(cache=True)
 def pairs_within(xa, xb, r):  # pragma: no cover
     """All index pairs (a, b) with |xa[a] − xb[b]| ≤ r, ordered by b, then by xa's first
-    coordinate: a sweep over ``xa`` sorted by that coordinate."""
+    coordinate: a sweep over ``xa`` sorted by that coordinate, once to count, once to fill."""
     order = np.argsort(xa[:, 0], kind="mergesort")
     xs = xa[order, 0]
     r2 = r * r
-    cap = 16 * (xb.shape[0] + 1)
-    pa = np.empty(cap, dtype=np.int64)
-    pb = np.empty(cap, dtype=np.int64)
-    k = 0
-    for b in range(xb.shape[0]):
-        bx, by = xb[b, 0], xb[b, 1]
-        for j in range(np.searchsorted(xs, bx - r), np.searchsorted(xs, bx + r, side="right")):
-            a = order[j]
-            dx, dy = xa[a, 0] - bx, xa[a, 1] - by
-            if dx * dx + dy * dy <= r2:
-                if k == cap:
-                    cap *= 2
-                    pa2 = np.empty(cap, dtype=np.int64)
-                    pb2 = np.empty(cap, dtype=np.int64)
-                    pa2[:k] = pa[:k]
-                    pb2[:k] = pb[:k]
-                    pa, pb = pa2, pb2
-                pa[k], pb[k] = a, b
-                k += 1
-    return pa[:k].copy(), pb[:k].copy()
+    pa = np.empty(0, dtype=np.int64)
+    pb = np.empty(0, dtype=np.int64)
+    for fill in (False, True):
+        k = 0
+        for b in range(xb.shape[0]):
+            bx, by = xb[b, 0], xb[b, 1]
+            for j in range(np.searchsorted(xs, bx - r),
+                           np.searchsorted(xs, bx + r, side="right")):
+                a = order[j]
+                dx, dy = xa[a, 0] - bx, xa[a, 1] - by
+                if dx * dx + dy * dy <= r2:
+                    if fill:
+                        pa[k], pb[k] = a, b
+                    k += 1
+        if not fill:
+            pa = np.empty(k, dtype=np.int64)
+            pb = np.empty(k, dtype=np.int64)
+    return pa, pb
 
 
 @numba.njit(cache=True)

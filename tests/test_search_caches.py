@@ -60,8 +60,7 @@ def jiggle(rng, x, step):
 @pytest.mark.parametrize("seed", range(4))
 def test_pairs_within_equals_the_tree_search(seed):
     """pairs_within gives the pair set of cKDTree.sparse_distance_matrix (distance <= r),
-    including points at the same first coordinate, duplicates and more pairs than its first
-    buffer holds."""
+    including points at the same first coordinate, duplicates and many pairs per point."""
     from scipy.spatial import cKDTree
 
     rng = np.random.default_rng(seed)
