@@ -265,19 +265,23 @@ class ParticleSet:
                      eps_p=eps_p, c=c, source=source)
         for name, val in given.items():
             shape, dtype, _ = _FIELDS[name]
+            arr = np.asarray(val, dtype=dtype)
+            if arr.shape == (k, *shape):  # most callers pass whole arrays
+                values[name] = arr
+                continue
             try:
-                values[name] = np.broadcast_to(np.asarray(val, dtype=dtype), (k, *shape))
+                values[name] = np.broadcast_to(arr, (k, *shape))
             except ValueError as err:
                 raise ValueError(f"ParticleSet.append: field {name!r} has shape "
                                  f"{np.shape(val)}, expected {(k, *shape)}") from err
         for name in ("m", "rho", "rho0", "h", "h0"):
-            bad = ~(np.isfinite(values[name]) & (values[name] > 0.0))
-            if np.any(bad):
-                i = int(np.flatnonzero(bad)[0])
+            val = values[name]
+            if not (val > 0.0).all() or not np.isfinite(val).all():
+                i = int(np.flatnonzero(~(np.isfinite(val) & (val > 0.0)))[0])
                 raise ValueError(f"ParticleSet.append: field {name!r} must be finite and > 0, "
                                  f"got {values[name][i]!r} for new particle {i}")
         for name in ("x", "v", "sdev", "p", "q", "e", "eps_p", "c"):
-            if not np.all(np.isfinite(values[name])):
+            if not np.isfinite(values[name]).all():
                 raise ValueError(f"ParticleSet.append: field {name!r} must be finite")
         values["id"] = np.arange(self.next_id, self.next_id + k, dtype=np.int64)
         self.reserve(self.n + k)
