@@ -952,13 +952,18 @@ _NO_GHOST_FIELDS = ((np.zeros((0, 2)),) * 2 + (np.zeros(0),) * 4 + (np.zeros((0,
 try:  # Numba is optional: the NumPy backend gives the same numbers.
     import numba as _nb
 
-    @_nb.njit(cache=True, fastmath=False)
+    @_nb.njit(cache=True, fastmath=False, error_model="numpy")
     def _pair_loop(pi, pj, n, xe, he, kappa, Ve, mpe, rhoe, ve, se, ce, alpha, beta, eps,
                    corrected, art, wq0, mring, first_ghost, A, Gv, Gs, Fs, Fv, es, ev,
                    Fr):  # pragma: no cover
         """The pair sums over the Verlet candidates (pi, pj); a candidate farther apart
         than κ h_ij is skipped here (the filter of NeighbourSearch.active_pairs, same test,
-        same order). Returns the number of active pairs."""
+        same order). Returns the number of active pairs.
+
+        The sums of point i = pi[k] are kept in locals over its run of pairs and written
+        back when i changes. The lists are sorted by i with j > i, so every term of a sum
+        is still added in the order of the pairs (the same bits as adding into the arrays
+        pair by pair); any other order gives the same sums to round-off."""
         norm = 10.0 / (7.0 * np.pi)
         n_active = 0
         # σ/ρ² per point once (the same divisions the pairs made, so the same bits)
@@ -967,8 +972,31 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
             rp2 = rhoe[p] * rhoe[p]
             for c in range(3):
                 sr[p, c] = se[p, c] / rp2
+        gs = np.zeros((3, 2))  # Gs of the current i
+        cur = -1
+        a00 = a01 = a10 = a11 = 0.0  # A of the current i
+        v00 = v01 = v10 = v11 = 0.0  # Gv
+        fs0 = fs1 = fv0 = fv1 = esa = eva = 0.0  # Fs, Fv, es, ev
         for k in range(pi.shape[0]):
             a = pi[k]
+            if a != cur:
+                if cur >= 0:  # write the finished point back
+                    A[cur, 0, 0], A[cur, 0, 1], A[cur, 1, 0], A[cur, 1, 1] = a00, a01, a10, a11
+                    Gv[cur, 0, 0], Gv[cur, 0, 1] = v00, v01
+                    Gv[cur, 1, 0], Gv[cur, 1, 1] = v10, v11
+                    Fs[cur, 0], Fs[cur, 1], Fv[cur, 0], Fv[cur, 1] = fs0, fs1, fv0, fv1
+                    es[cur], ev[cur] = esa, eva
+                    if corrected:
+                        for c in range(3):
+                            Gs[cur, c, 0], Gs[cur, c, 1] = gs[c, 0], gs[c, 1]
+                cur = a
+                a00, a01, a10, a11 = A[a, 0, 0], A[a, 0, 1], A[a, 1, 0], A[a, 1, 1]
+                v00, v01, v10, v11 = Gv[a, 0, 0], Gv[a, 0, 1], Gv[a, 1, 0], Gv[a, 1, 1]
+                fs0, fs1, fv0, fv1 = Fs[a, 0], Fs[a, 1], Fv[a, 0], Fv[a, 1]
+                esa, eva = es[a], ev[a]
+                if corrected:
+                    for c in range(3):
+                        gs[c, 0], gs[c, 1] = Gs[a, c, 0], Gs[a, c, 1]
             b = pj[k]
             x0 = xe[a, 0] - xe[b, 0]
             x1 = xe[a, 1] - xe[b, 1]
@@ -995,14 +1023,14 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
             # correction matrix and velocity gradient sums
             dv0 = ve[b, 0] - ve[a, 0]
             dv1 = ve[b, 1] - ve[a, 1]
-            A[a, 0, 0] -= Vb * x0 * g0
-            A[a, 0, 1] -= Vb * x0 * g1
-            A[a, 1, 0] -= Vb * x1 * g0
-            A[a, 1, 1] -= Vb * x1 * g1
-            Gv[a, 0, 0] += Vb * dv0 * g0
-            Gv[a, 0, 1] += Vb * dv0 * g1
-            Gv[a, 1, 0] += Vb * dv1 * g0
-            Gv[a, 1, 1] += Vb * dv1 * g1
+            a00 -= Vb * x0 * g0
+            a01 -= Vb * x0 * g1
+            a10 -= Vb * x1 * g0
+            a11 -= Vb * x1 * g1
+            v00 += Vb * dv0 * g0
+            v01 += Vb * dv0 * g1
+            v10 += Vb * dv1 * g0
+            v11 += Vb * dv1 * g1
             if breal:
                 A[b, 0, 0] -= Va * x0 * g0
                 A[b, 0, 1] -= Va * x0 * g1
@@ -1015,8 +1043,8 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
             if corrected:
                 for c in range(3):
                     ds = se[b, c] - se[a, c]
-                    Gs[a, c, 0] += Vb * ds * g0
-                    Gs[a, c, 1] += Vb * ds * g1
+                    gs[c, 0] += Vb * ds * g0
+                    gs[c, 1] += Vb * ds * g1
                     if breal:
                         Gs[b, c, 0] += Va * ds * g0
                         Gs[b, c, 1] += Va * ds * g1
@@ -1047,12 +1075,12 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
             mb = mpe[b]
             wE = 0.5 * (dv0 * t0 + dv1 * t1)  # −½ vᵢⱼ·Tg with vᵢⱼ = −dv
             wV = -0.5 * Pi * (dv0 * g0 + dv1 * g1)
-            Fs[a, 0] += mb * t0
-            Fs[a, 1] += mb * t1
-            Fv[a, 0] -= mb * Pi * g0
-            Fv[a, 1] -= mb * Pi * g1
-            es[a] += mb * wE
-            ev[a] += mb * wV
+            fs0 += mb * t0
+            fs1 += mb * t1
+            fv0 -= mb * Pi * g0
+            fv1 -= mb * Pi * g1
+            esa += mb * wE
+            eva += mb * wV
             if breal:
                 Fs[b, 0] -= ma * t0
                 Fs[b, 1] -= ma * t1
@@ -1065,8 +1093,17 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
                 Fr[b, 1] -= mring[a] * mb * (t1 - Pi * g1)
                 # The ghost's cell keeps its own energy equation: the particle takes the
                 # whole pair work, so the pair's force and reaction do no unbooked work.
-                es[a] += mb * wE
-                ev[a] += mb * wV
+                esa += mb * wE
+                eva += mb * wV
+        if cur >= 0:
+            A[cur, 0, 0], A[cur, 0, 1], A[cur, 1, 0], A[cur, 1, 1] = a00, a01, a10, a11
+            Gv[cur, 0, 0], Gv[cur, 0, 1] = v00, v01
+            Gv[cur, 1, 0], Gv[cur, 1, 1] = v10, v11
+            Fs[cur, 0], Fs[cur, 1], Fv[cur, 0], Fv[cur, 1] = fs0, fs1, fv0, fv1
+            es[cur], ev[cur] = esa, eva
+            if corrected:
+                for c in range(3):
+                    Gs[cur, c, 0], Gs[cur, c, 1] = gs[c, 0], gs[c, 1]
         return n_active
 
     @_nb.njit(cache=True)
