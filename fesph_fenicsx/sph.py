@@ -952,6 +952,26 @@ _NO_GHOST_FIELDS = ((np.zeros((0, 2)),) * 2 + (np.zeros(0),) * 4 + (np.zeros((0,
 try:  # Numba is optional: the NumPy backend gives the same numbers.
     import numba as _nb
 
+    @_nb.njit(cache=True)
+    def _pack_sums(A, Gv, Fs, Fv, es, ev, acc, into):  # pragma: no cover
+        """Copy the sums into the rows of ``acc`` (``into``) or back out of them:
+        A00 A01 A10 A11, Gv (same order), Fs0 Fs1, Fv0 Fv1, es, ev."""
+        for p in range(acc.shape[0]):
+            for r in range(2):
+                for c in range(2):
+                    if into:
+                        acc[p, 2 * r + c], acc[p, 4 + 2 * r + c] = A[p, r, c], Gv[p, r, c]
+                    else:
+                        A[p, r, c], Gv[p, r, c] = acc[p, 2 * r + c], acc[p, 4 + 2 * r + c]
+                if into:
+                    acc[p, 8 + r], acc[p, 10 + r] = Fs[p, r], Fv[p, r]
+                else:
+                    Fs[p, r], Fv[p, r] = acc[p, 8 + r], acc[p, 10 + r]
+            if into:
+                acc[p, 12], acc[p, 13] = es[p], ev[p]
+            else:
+                es[p], ev[p] = acc[p, 12], acc[p, 13]
+
     @_nb.njit(cache=True, fastmath=False, error_model="numpy")
     def _pair_loop(pi, pj, n, xe, he, kappa, Ve, mpe, rhoe, ve, se, ce, alpha, beta, eps,
                    corrected, art, wq0, mring, first_ghost, A, Gv, Gs, Fs, Fv, es, ev,
@@ -960,47 +980,57 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
         than κ h_ij is skipped here (the filter of NeighbourSearch.active_pairs, same test,
         same order). Returns the number of active pairs.
 
-        The sums of point i = pi[k] are kept in locals over its run of pairs and written
-        back when i changes. The lists are sorted by i with j > i, so every term of a sum
-        is still added in the order of the pairs (the same bits as adding into the arrays
-        pair by pair); any other order gives the same sums to round-off."""
+        Each point's inputs (x, h, V, m′, ρ, c, v, σ/ρ²) are packed into one row of ``pt``
+        and its sums (A, Gv, Fs, Fv, es, ev) into one row of ``acc``, so a partner j costs a
+        cache line or two rather than one per array; σ/ρ² is made once per point (the same
+        divisions the pairs made). The sums of point i = pi[k] are kept in locals over its
+        run of pairs and written back when i changes. The lists are sorted by i with j > i,
+        so every term of a sum is added in the order of the pairs: the same bits as adding
+        into the arrays pair by pair (any other order gives the same sums to round-off)."""
         norm = 10.0 / (7.0 * np.pi)
         n_active = 0
-        # σ/ρ² per point once (the same divisions the pairs made, so the same bits)
-        sr = np.empty((se.shape[0], 3))
-        for p in range(se.shape[0]):
+        ne = xe.shape[0]
+        pt = np.empty((ne, 12))  # x0 x1 h V m′ ρ c v0 v1, σ/ρ² rr zz rz
+        for p in range(ne):
             rp2 = rhoe[p] * rhoe[p]
+            pt[p, 0], pt[p, 1], pt[p, 2], pt[p, 3] = xe[p, 0], xe[p, 1], he[p], Ve[p]
+            pt[p, 4], pt[p, 5], pt[p, 6] = mpe[p], rhoe[p], ce[p]
+            pt[p, 7], pt[p, 8] = ve[p, 0], ve[p, 1]
             for c in range(3):
-                sr[p, c] = se[p, c] / rp2
-        gs = np.zeros((3, 2))  # Gs of the current i
+                pt[p, 9 + c] = se[p, c] / rp2
+        acc = np.empty((n, 14))
+        _pack_sums(A, Gv, Fs, Fv, es, ev, acc, True)
+        gs = np.zeros((3, 2))  # Gs of the current i (corrected form)
         cur = -1
-        a00 = a01 = a10 = a11 = 0.0  # A of the current i
-        v00 = v01 = v10 = v11 = 0.0  # Gv
-        fs0 = fs1 = fv0 = fv1 = esa = eva = 0.0  # Fs, Fv, es, ev
+        a00 = a01 = a10 = a11 = v00 = v01 = v10 = v11 = 0.0  # A, Gv of the current i
+        fs0 = fs1 = fv0 = fv1 = esa = eva = 0.0  # Fs, Fv, es, ev of the current i
+        xa0 = xa1 = ha = Va = ma = ra = ca = va0 = va1 = sa0 = sa1 = sa2 = 0.0  # its inputs
         for k in range(pi.shape[0]):
             a = pi[k]
             if a != cur:
                 if cur >= 0:  # write the finished point back
-                    A[cur, 0, 0], A[cur, 0, 1], A[cur, 1, 0], A[cur, 1, 1] = a00, a01, a10, a11
-                    Gv[cur, 0, 0], Gv[cur, 0, 1] = v00, v01
-                    Gv[cur, 1, 0], Gv[cur, 1, 1] = v10, v11
-                    Fs[cur, 0], Fs[cur, 1], Fv[cur, 0], Fv[cur, 1] = fs0, fs1, fv0, fv1
-                    es[cur], ev[cur] = esa, eva
+                    acc[cur, 0], acc[cur, 1], acc[cur, 2], acc[cur, 3] = a00, a01, a10, a11
+                    acc[cur, 4], acc[cur, 5], acc[cur, 6], acc[cur, 7] = v00, v01, v10, v11
+                    acc[cur, 8], acc[cur, 9], acc[cur, 10], acc[cur, 11] = fs0, fs1, fv0, fv1
+                    acc[cur, 12], acc[cur, 13] = esa, eva
                     if corrected:
                         for c in range(3):
                             Gs[cur, c, 0], Gs[cur, c, 1] = gs[c, 0], gs[c, 1]
                 cur = a
-                a00, a01, a10, a11 = A[a, 0, 0], A[a, 0, 1], A[a, 1, 0], A[a, 1, 1]
-                v00, v01, v10, v11 = Gv[a, 0, 0], Gv[a, 0, 1], Gv[a, 1, 0], Gv[a, 1, 1]
-                fs0, fs1, fv0, fv1 = Fs[a, 0], Fs[a, 1], Fv[a, 0], Fv[a, 1]
-                esa, eva = es[a], ev[a]
+                a00, a01, a10, a11 = acc[a, 0], acc[a, 1], acc[a, 2], acc[a, 3]
+                v00, v01, v10, v11 = acc[a, 4], acc[a, 5], acc[a, 6], acc[a, 7]
+                fs0, fs1, fv0, fv1 = acc[a, 8], acc[a, 9], acc[a, 10], acc[a, 11]
+                esa, eva = acc[a, 12], acc[a, 13]
+                xa0, xa1, ha, Va, ma = pt[a, 0], pt[a, 1], pt[a, 2], pt[a, 3], pt[a, 4]
+                ra, ca, va0, va1 = pt[a, 5], pt[a, 6], pt[a, 7], pt[a, 8]
+                sa0, sa1, sa2 = pt[a, 9], pt[a, 10], pt[a, 11]
                 if corrected:
                     for c in range(3):
                         gs[c, 0], gs[c, 1] = Gs[a, c, 0], Gs[a, c, 1]
             b = pj[k]
-            x0 = xe[a, 0] - xe[b, 0]
-            x1 = xe[a, 1] - xe[b, 1]
-            hk = 0.5 * (he[a] + he[b])
+            x0 = xa0 - pt[b, 0]
+            x1 = xa1 - pt[b, 1]
+            hk = 0.5 * (ha + pt[b, 2])
             r2 = x0 * x0 + x1 * x1
             if not r2 < (kappa * hk) ** 2:
                 continue
@@ -1017,12 +1047,11 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
             f = norm / (h * h * h) * dw / r
             g0 = f * x0
             g1 = f * x1
-            Va = Ve[a]
-            Vb = Ve[b]
+            Vb = pt[b, 3]
             breal = b < n
             # correction matrix and velocity gradient sums
-            dv0 = ve[b, 0] - ve[a, 0]
-            dv1 = ve[b, 1] - ve[a, 1]
+            dv0 = pt[b, 7] - va0
+            dv1 = pt[b, 8] - va1
             a00 -= Vb * x0 * g0
             a01 -= Vb * x0 * g1
             a10 -= Vb * x1 * g0
@@ -1032,14 +1061,14 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
             v10 += Vb * dv1 * g0
             v11 += Vb * dv1 * g1
             if breal:
-                A[b, 0, 0] -= Va * x0 * g0
-                A[b, 0, 1] -= Va * x0 * g1
-                A[b, 1, 0] -= Va * x1 * g0
-                A[b, 1, 1] -= Va * x1 * g1
-                Gv[b, 0, 0] += Va * dv0 * g0
-                Gv[b, 0, 1] += Va * dv0 * g1
-                Gv[b, 1, 0] += Va * dv1 * g0
-                Gv[b, 1, 1] += Va * dv1 * g1
+                acc[b, 0] -= Va * x0 * g0
+                acc[b, 1] -= Va * x0 * g1
+                acc[b, 2] -= Va * x1 * g0
+                acc[b, 3] -= Va * x1 * g1
+                acc[b, 4] += Va * dv0 * g0
+                acc[b, 5] += Va * dv0 * g1
+                acc[b, 6] += Va * dv1 * g0
+                acc[b, 7] += Va * dv1 * g1
             if corrected:
                 for c in range(3):
                     ds = se[b, c] - se[a, c]
@@ -1053,11 +1082,11 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
             Pi = 0.0
             if vx < 0.0:
                 mu = hk * vx / (r2 + eps * hk * hk)
-                Pi = (-alpha * 0.5 * (ce[a] + ce[b]) * mu + beta * mu * mu) / (
-                    0.5 * (rhoe[a] + rhoe[b]))
-            T0 = sr[a, 0] + sr[b, 0]
-            T1 = sr[a, 1] + sr[b, 1]
-            T2 = sr[a, 2] + sr[b, 2]
+                Pi = (-alpha * 0.5 * (ca + pt[b, 6]) * mu + beta * mu * mu) / (
+                    0.5 * (ra + pt[b, 5]))
+            T0 = sa0 + pt[b, 9]
+            T1 = sa1 + pt[b, 10]
+            T2 = sa2 + pt[b, 11]
             if wq0 > 0.0:
                 if q < 1.0:
                     ws = 1.0 - 1.5 * q * q + 0.75 * q * q * q
@@ -1071,8 +1100,7 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
                 T2 += (art[a, 2] + art[b, 2]) * fn
             t0 = T0 * g0 + T2 * g1
             t1 = T2 * g0 + T1 * g1
-            ma = mpe[a]
-            mb = mpe[b]
+            mb = pt[b, 4]
             wE = 0.5 * (dv0 * t0 + dv1 * t1)  # −½ vᵢⱼ·Tg with vᵢⱼ = −dv
             wV = -0.5 * Pi * (dv0 * g0 + dv1 * g1)
             fs0 += mb * t0
@@ -1082,12 +1110,12 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
             esa += mb * wE
             eva += mb * wV
             if breal:
-                Fs[b, 0] -= ma * t0
-                Fs[b, 1] -= ma * t1
-                Fv[b, 0] += ma * Pi * g0
-                Fv[b, 1] += ma * Pi * g1
-                es[b] += ma * wE
-                ev[b] += ma * wV
+                acc[b, 8] -= ma * t0
+                acc[b, 9] -= ma * t1
+                acc[b, 10] += ma * Pi * g0
+                acc[b, 11] += ma * Pi * g1
+                acc[b, 12] += ma * wE
+                acc[b, 13] += ma * wV
             elif mring.shape[0] > 0 and b >= first_ghost:
                 Fr[b, 0] -= mring[a] * mb * (t0 - Pi * g0)
                 Fr[b, 1] -= mring[a] * mb * (t1 - Pi * g1)
@@ -1096,14 +1124,14 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
                 esa += mb * wE
                 eva += mb * wV
         if cur >= 0:
-            A[cur, 0, 0], A[cur, 0, 1], A[cur, 1, 0], A[cur, 1, 1] = a00, a01, a10, a11
-            Gv[cur, 0, 0], Gv[cur, 0, 1] = v00, v01
-            Gv[cur, 1, 0], Gv[cur, 1, 1] = v10, v11
-            Fs[cur, 0], Fs[cur, 1], Fv[cur, 0], Fv[cur, 1] = fs0, fs1, fv0, fv1
-            es[cur], ev[cur] = esa, eva
+            acc[cur, 0], acc[cur, 1], acc[cur, 2], acc[cur, 3] = a00, a01, a10, a11
+            acc[cur, 4], acc[cur, 5], acc[cur, 6], acc[cur, 7] = v00, v01, v10, v11
+            acc[cur, 8], acc[cur, 9], acc[cur, 10], acc[cur, 11] = fs0, fs1, fv0, fv1
+            acc[cur, 12], acc[cur, 13] = esa, eva
             if corrected:
                 for c in range(3):
                     Gs[cur, c, 0], Gs[cur, c, 1] = gs[c, 0], gs[c, 1]
+        _pack_sums(A, Gv, Fs, Fv, es, ev, acc, False)
         return n_active
 
     @_nb.njit(cache=True)
