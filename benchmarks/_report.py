@@ -9,9 +9,21 @@ import time
 from pathlib import Path
 
 
+def _cpu_model() -> str:
+    """The CPU's model name from /proc/cpuinfo (Linux), or "" where there is none."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return ""
+
+
 def machine_meta(comm) -> dict:
     """The machine, Python, ranks, date and load average of a benchmark run."""
-    return {"machine": platform.node(), "processor": platform.processor(),
+    return {"machine": platform.node(), "processor": platform.processor() or _cpu_model(),
             "python": platform.python_version(), "ranks": comm.size,
             "date": time.strftime("%Y-%m-%d %H:%M"),
             "load_average_at_end": [round(x, 2) for x in os.getloadavg()]}
