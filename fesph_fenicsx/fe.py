@@ -35,6 +35,18 @@ def _area2(x, cells, k) -> float:
 
 
 @numba.njit(cache=True, error_model="numpy")
+def _node_mean_kernel(field, cells, which):
+    """(f₀ + f₁ + f₂)/3 over the nodes of cells ``which`` of a (n, 2) nodal field, in NumPy's
+    order of operations (so the same bits as the array expression)."""
+    out = np.empty((which.shape[0], 2))
+    for i in range(which.shape[0]):
+        a, b, c = cells[which[i], 0], cells[which[i], 1], cells[which[i], 2]
+        for j in range(2):
+            out[i, j] = (field[a, j] + field[b, j] + field[c, j]) / 3.0
+    return out
+
+
+@numba.njit(cache=True, error_model="numpy")
 def _area_kernel(x, cells, orientation):
     out = np.empty(cells.shape[0])
     for k in range(cells.shape[0]):
@@ -308,7 +320,11 @@ class FESolid:
 
     def node_mean(self, field: Array, cells: npt.ArrayLike | None = None) -> Array:
         """Mean over each cell's three nodes of a nodal field (k, 2), e.g. the centroid of
-        x; all cells, or the cells ``cells``. (Three adds: faster than ``mean(axis=1)``.)"""
+        x; all cells, or the cells ``cells`` (indices). Compiled for (n, 2) float fields."""
+        if field.ndim == 2 and field.shape[1] == 2 and field.dtype == np.float64:
+            which = np.arange(self.n_cells) if cells is None else np.asarray(cells)
+            which = np.flatnonzero(which) if which.dtype == bool else which.astype(np.int64)
+            return _node_mean_kernel(field, self.cells, which)
         c = self.cells if cells is None else self.cells[cells]
         return (field[c[:, 0]] + field[c[:, 1]] + field[c[:, 2]]) / 3.0
 

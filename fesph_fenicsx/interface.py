@@ -811,8 +811,76 @@ def points_in_active_cells(pts, x, cells, active, tol=-1e-12):  # pragma: no cov
 
 @numba.njit(cache=True)
 def any_point_within(q, pts, dist):  # pragma: no cover
-    """For each query point q[i]: is some point of ``pts`` closer than ``dist`` (m)? A sweep
-    over the points sorted by their first coordinate (O((q + pts) log pts + matches))."""
+    """For each query point q[i]: is some point of ``pts`` closer than ``dist`` (m)?
+
+    A few points are tested directly. Otherwise the points are binned (a counting sort) in
+    square cells of side ≥ ``dist`` (widened until there are at most ~4 cells a point) and
+    each query looks at the 3 × 3 cells around its own: O(q + pts + matches), whatever the
+    shape of the cloud (a sweep along one coordinate degrades to O(q · pts) when the points
+    crowd into a strip, as the particles of a crater do along the axis). Points with a
+    non-finite coordinate fall back to that sweep (:func:`_any_point_within_sweep`)."""
+    k, m = q.shape[0], pts.shape[0]
+    out = np.zeros(k, dtype=np.bool_)
+    if k == 0 or m == 0 or not dist > 0.0:
+        return out
+    d2 = dist * dist
+    if m <= 16:
+        for i in range(k):
+            for p in range(m):
+                dx, dy = pts[p, 0] - q[i, 0], pts[p, 1] - q[i, 1]
+                if dx * dx + dy * dy < d2:
+                    out[i] = True
+                    break
+        return out
+    x0, x1 = pts[:, 0].min(), pts[:, 0].max()
+    y0, y1 = pts[:, 1].min(), pts[:, 1].max()
+    if not (np.isfinite(x0) and np.isfinite(x1) and np.isfinite(y0) and np.isfinite(y1)):
+        return _any_point_within_sweep(q, pts, dist)
+    side = dist
+    while ((x1 - x0) / side + 1.0) * ((y1 - y0) / side + 1.0) > 4.0 * m + 16.0:
+        side *= 2.0
+    nx, ny = int((x1 - x0) / side) + 1, int((y1 - y0) / side) + 1
+    bin_of = np.empty(m, dtype=np.int64)
+    start = np.zeros(nx * ny + 1, dtype=np.int64)
+    for p in range(m):
+        b = min(int((pts[p, 0] - x0) / side), nx - 1) * ny + min(int((pts[p, 1] - y0) / side),
+                                                                 ny - 1)
+        bin_of[p] = b
+        start[b + 1] += 1
+    for b in range(nx * ny):
+        start[b + 1] += start[b]
+    fill = start[:-1].copy()
+    order = np.empty(m, dtype=np.int64)
+    for p in range(m):
+        order[fill[bin_of[p]]] = p
+        fill[bin_of[p]] += 1
+    for i in range(k):
+        fx, fy = (q[i, 0] - x0) / side, (q[i, 1] - y0) / side
+        if not (-2.0 < fx < nx + 1.0 and -2.0 < fy < ny + 1.0):
+            continue  # farther than one cell (≥ dist) from every point, or not finite
+        cx, cy = int(np.floor(fx)), int(np.floor(fy))
+        found = False
+        for bx in range(max(cx - 1, 0), min(cx + 1, nx - 1) + 1):
+            for by in range(max(cy - 1, 0), min(cy + 1, ny - 1) + 1):
+                b = bx * ny + by
+                for j in range(start[b], start[b + 1]):
+                    p = order[j]
+                    dx, dy = pts[p, 0] - q[i, 0], pts[p, 1] - q[i, 1]
+                    if dx * dx + dy * dy < d2:
+                        found = True
+                        break
+                if found:
+                    break
+            if found:
+                break
+        out[i] = found
+    return out
+
+
+@numba.njit(cache=True)
+def _any_point_within_sweep(q, pts, dist):  # pragma: no cover
+    """:func:`any_point_within` by a sweep over the points sorted by their first coordinate
+    (O((q + pts) log pts + q · strip)); the reference of the binned search."""
     k = q.shape[0]
     out = np.zeros(k, dtype=np.bool_)
     if k == 0 or pts.shape[0] == 0:

@@ -273,6 +273,25 @@ def test_fused_kinematics_and_density_match_their_parts(fe):
     np.testing.assert_allclose(q, q_ref, rtol=1e-15, atol=0.0)
 
 
+def test_node_mean_kernel_matches_numpy(fe):
+    """FESolid.node_mean (compiled for (n, 2) float fields) gives bit for bit the NumPy
+    expression, for all cells, an index list and a boolean mask, and other fields go the
+    NumPy way."""
+    rng = np.random.default_rng(37 + fe.comm.rank)
+    field = rng.standard_normal((fe.n_nodes, 2)) * 1e-3
+    c = fe.cells
+    ref = (field[c[:, 0]] + field[c[:, 1]] + field[c[:, 2]]) / 3.0
+    assert np.array_equal(fe.node_mean(field), ref)
+    pick = rng.permutation(fe.n_cells)[: fe.n_cells // 3]
+    assert np.array_equal(fe.node_mean(field, pick), ref[pick])
+    mask = rng.uniform(size=fe.n_cells) < 0.5
+    assert np.array_equal(fe.node_mean(field, mask), ref[mask])
+    scalar = field[:, 0].copy()
+    assert np.array_equal(fe.node_mean(scalar),
+                          (scalar[c[:, 0]] + scalar[c[:, 1]] + scalar[c[:, 2]]) / 3.0)
+    assert np.array_equal(fe.centroid(), fe.node_mean(fe.x))
+
+
 def test_stress_columns_kernel_matches_stress_for_forces(fe):
     """The compiled fill of the stress function equals stress_for_forces, dof by dof."""
     from fesph_fenicsx.fe import _stress_columns_kernel

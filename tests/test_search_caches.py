@@ -15,6 +15,7 @@ from fesph_fenicsx.cases import taylor_scene
 from fesph_fenicsx.conversion import points_in_triangles
 from fesph_fenicsx.interface import (
     VerletPairs,
+    _any_point_within_sweep,
     _cell_h,
     _ghost_fields,
     _max_cell_h,
@@ -269,6 +270,29 @@ def test_any_point_within_matches_brute_force():
         d = np.linalg.norm(q[:, None, :] - pts[None, :, :], axis=2)
         np.testing.assert_array_equal(any_point_within(q, pts, dist), (d < dist).any(axis=1))
     assert not any_point_within(q, np.zeros((0, 2)), 1.0).any()
+
+
+@pytest.mark.parametrize("n_pts", [3, 16, 17, 2000])
+def test_any_point_within_binned_matches_sweep_and_brute_force(n_pts):
+    """The binned search (and its direct test for a few points) against the sorted sweep and
+    brute force: uniform, strip-like (a crater's particles along the axis) and clustered
+    clouds, queries inside and far outside, distances from tiny to larger than the cloud."""
+    rng = np.random.default_rng(SEED + 6)
+    clouds = [rng.uniform(0.0, 1.0, (n_pts, 2)),
+              np.column_stack([rng.uniform(0.0, 1e-3, n_pts), rng.uniform(0.0, 1.0, n_pts)]),
+              np.repeat(rng.uniform(0.0, 1.0, (max(n_pts // 50, 1), 2)), 50, axis=0)[:n_pts]
+              + rng.normal(0.0, 1e-3, (n_pts, 2))]
+    q = np.concatenate([rng.uniform(-0.2, 1.2, (500, 2)), [[1e9, 0.5], [-1e9, -1e9]]])
+    for pts in clouds:
+        for dist in (1e-6, 3e-4, 0.02, 0.3, 5.0):
+            d = np.linalg.norm(q[:, None, :] - pts[None, :, :], axis=2)
+            got = any_point_within(q, pts, dist)
+            np.testing.assert_array_equal(got, (d < dist).any(axis=1))
+            np.testing.assert_array_equal(got, _any_point_within_sweep(q, pts, dist))
+    bad = clouds[0].copy()
+    bad[0] = np.nan  # a broken cloud falls back to the sweep (no crash, the finite points count)
+    np.testing.assert_array_equal(any_point_within(q, bad, 0.02),
+                                  _any_point_within_sweep(q, bad, 0.02))
 
 
 # --------------------------------------------------------------------------------------------
