@@ -945,6 +945,10 @@ def _pair_sums_numpy(i: IntArray, j: IntArray, n: int, dx: Array, hij: Array, ka
 
 _NO_MASK = np.zeros(0, dtype=np.bool_)
 _NO_IDS = np.zeros(0, dtype=np.int64)  # no ghosts: the list still follows appends
+_NO_MRING = np.zeros(0)  # no ghosts: no reactions to weigh
+#: compute_rates does steps 2-4 in one compiled call where it can (tests switch it off to
+#: compare with the separate kernels).
+_FUSED = True
 #: The ghost arguments of ``_extend_loop`` without ghosts: x, v, h, m, ρ, c, s, p, q.
 _NO_GHOST_FIELDS = ((np.zeros((0, 2)),) * 2 + (np.zeros(0),) * 4 + (np.zeros((0, 3, 3)),)
                     + (np.zeros(0),) * 2)
@@ -1483,6 +1487,33 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
             out[g, 1] += Fr[first + ng + k, 1]
         return out
 
+    @_nb.njit(cache=True)
+    def _rates_loop(x, v, h, m, rho, c, sdev, p, q, xg, vg, hg, mg, rhog, cg, sdevg, pg, qg,
+                    mirror_real, mirror_ghost, axi, r_min_factor, pi, pj, kappa, alpha, beta,
+                    eps, corrected, mring, axis_blend, cond_tol):  # pragma: no cover
+        """Steps 2–4 of :func:`compute_rates` in one call: the extended arrays, the pair
+        sums, the finish and the ghosts' reactions, by the same kernels in the same order
+        (so the same bits), without handing the intermediate arrays to Python (each array
+        a compiled call returns costs about a microsecond). No artificial stress, one rank's
+        whole list. Returns D, W, L, dρ/dt, dv/dt, de/dt, the viscous heating, the
+        fallback mask, the ghost forces and the number of active pairs."""
+        xe, ve, he, Ve, rhoe, ce, se, mpe, sig = _extend_loop(
+            x, v, h, m, rho, c, sdev, p, q, xg, vg, hg, mg, rhog, cg, sdevg, pg, qg,
+            mirror_real, mirror_ghost, axi, r_min_factor)
+        n, ne, ng = x.shape[0], xe.shape[0], xg.shape[0]
+        first = n + mirror_real.shape[0]
+        A, Gv, Gs = np.zeros((n, 2, 2)), np.zeros((n, 2, 2)), np.zeros((n, 3, 2))
+        Fs, Fv, es, ev = np.zeros((n, 2)), np.zeros((n, 2)), np.zeros(n), np.zeros(n)
+        Fr = np.zeros((ne, 2))
+        n_active = _pair_loop(pi, pj, n, xe, he, kappa, Ve, mpe, rhoe, ve, se, ce, alpha,
+                              beta, eps, corrected, np.zeros((1, 3)), 0.0, mring, first, A, Gv,
+                              Gs, Fs, Fv, es, ev, Fr)
+        D, Wsp, L, drho, dv, de, bad = _finish_loop(A, Gv, Gs, Fs, Fv, es, ev, x, v, h, rho,
+                                                    sig, axi, r_min_factor, axis_blend,
+                                                    cond_tol, corrected)
+        return D, Wsp, L, drho, dv, de, ev, bad, _ghost_force_loop(Fr, first, ng,
+                                                                    mirror_ghost), n_active
+
     HAVE_NUMBA = True
 except ImportError:  # pragma: no cover
     HAVE_NUMBA = False
@@ -1582,7 +1613,10 @@ class Rates:
             it to the FE cells conserves linear momentum exactly.
         timings: seconds per stage: "neighbours" (list update, and the distance filter on
             the NumPy backend; the Numba loop filters inside "pair_sums"), "extend"
-            (extended arrays), "pair_sums", "finish" (A⁻¹, D, W, momentum), "total".
+            (extended arrays), "pair_sums", "finish" (A⁻¹, D, W, momentum), "total". On one
+            rank without artificial stress the Numba backend does extend, pair sums and
+            finish in one compiled call, all timed as "pair_sums" ("extend" and "finish"
+            are 0 then).
     """
 
     D: Array
@@ -1737,6 +1771,26 @@ def compute_rates(particles: ParticleSet, mode: GeometryMode,
                             particles.id)
     # extended arrays
     t1 = time.perf_counter()
+    fused = (_FUSED and opt.backend == "numba" and HAVE_NUMBA and search.comm is None
+             and not opt.artificial_stress > 0.0)
+    if fused:  # steps 2-4 in one compiled call (the same kernels as below)
+        gf = _NO_GHOST_FIELDS if g is None else (
+            xg, _f64c(g.v), hg, _f64c(g.m), _f64c(g.rho), _f64c(g.c), _f64c(g.sdev),
+            _f64c(g.p), _f64c(g.q))
+        D, Wsp, L, drho, dv, de, ev, bad, ghost_force, n_pairs = _rates_loop(
+            x, v, h, particles.m, rho, particles.c, particles.sdev, particles.p, particles.q,
+            *gf, search.mirror_real, search.mirror_ghost, axi, float(opt.r_min_factor),
+            search.pairs_i, search.pairs_j, float(opt.support), float(opt.alpha),
+            float(opt.beta), float(opt.eps_visc), opt.momentum_form == "corrected",
+            particles.m if ng else _NO_MRING, float(opt.axis_blend), float(opt.cond_tol))
+        t2 = time.perf_counter()
+        return Rates(D=D, W=Wsp, L=L, drho_dt=drho, dv_dt=dv, de_dt=de, de_visc_dt=ev,
+                     ghost_force=ghost_force, fallback=bad, n_pairs=int(n_pairs),
+                     n_candidates=search.n_candidates,
+                     n_mirrors=search.mirror_real.shape[0] + search.mirror_ghost.shape[0],
+                     n_ghosts=ng, rebuilt=rebuilt,
+                     timings={"neighbours": t1 - t0, "extend": 0.0, "pair_sums": t2 - t1,
+                              "finish": 0.0, "total": t2 - t0})
     if opt.backend == "numba" and HAVE_NUMBA:
         gf = _NO_GHOST_FIELDS if g is None else (
             xg, _f64c(g.v), hg, _f64c(g.m), _f64c(g.rho), _f64c(g.c), _f64c(g.sdev),

@@ -579,6 +579,33 @@ def test_extended_arrays_compiled_equal_numpy(mode):
             assert a.shape == b.shape and np.array_equal(a, b), (name, g is None)
 
 
+def test_fused_rates_equal_separate_kernels(mode, monkeypatch):
+    """compute_rates' one-call path (extended arrays, pair sums, finish and the ghosts'
+    reactions in one compiled call) gives bit for bit what the separate kernels give, with
+    and without ghosts, for both momentum forms, with mirrors present."""
+    ps = make_block(mode, seed=9, random_state=True)
+    _, sub, ghosts = split_block(ps)
+    names = ("D", "W", "L", "drho_dt", "dv_dt", "de_dt", "de_visc_dt", "fallback",
+             "ghost_force")
+    for g in (None, ghosts):
+        for form in ("symmetric", "corrected"):
+            opt = sph.SPHOptions(momentum_form=form)
+            out = []
+            for fused in (True, False):
+                monkeypatch.setattr(sph, "_FUSED", fused)
+                search = sph.NeighbourSearch(support=opt.support, skin=opt.skin)
+                out.append(sph.compute_rates(sub, mode, opt, g, search))
+            a, b = out
+            assert a.timings["extend"] == 0.0 and b.timings["extend"] > 0.0
+            assert a.n_pairs == b.n_pairs > 0 and a.n_mirrors == b.n_mirrors
+            if mode == "axisymmetric":
+                assert a.n_mirrors > 0
+            for name in names:
+                u, w = getattr(a, name), getattr(b, name)
+                assert u.shape == w.shape and np.array_equal(u, w), (name, form, g is None)
+            assert g is None or np.abs(a.ghost_force).max() > 0.0
+
+
 def test_ghosts_give_but_do_not_receive(mode):
     """Splitting a block into real particles and ghosts leaves the real particles' rates."""
     ps = make_block(mode, seed=7, random_state=True)
