@@ -397,6 +397,41 @@ def _particle_contacts(ps, ks, px, s2, shifted, reach, R, xi_tol):  # pragma: no
 
 
 @numba.njit(cache=True)
+def _particle_slide_pass(ps, ks, px, pv, pm, s2, shifted, reach, R, xi_tol, fx, fv, cells,
+                         active, fixed, wall_p, wall_n, xn, vn, mn, seg, nrm, move_positions,
+                         local, pos):  # pragma: no cover
+    """One rank's whole particle slide-line pass after the candidate pairs, in one call:
+    :func:`_particle_contacts`, the in-cell test of the particles it asks about
+    (:func:`points_in_active_cells`), :func:`_particle_slide_kernel`, and, when the pairs
+    were applied, the gathered nodes written back into the FE arrays ``fx``, ``fv`` (rows
+    ``local`` from ``pos``) with the held components zeroed, as ``NodeExchange.scatter`` and
+    ``fe.v[fe.fixed] = 0`` do. Returns (status, slave particles, segments, energy per
+    pair) as the slide kernel does, status −3 for no contact at all (nothing changed)."""
+    best_k, best_d, any_hit, ask = _particle_contacts(ps, ks, px, s2, shifted, reach, R,
+                                                      xi_tol)
+    if not any_hit:
+        return -3, np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros(0)
+    inside = np.zeros(px.shape[0], dtype=np.bool_)
+    if ask.shape[0] > 0:
+        got = points_in_active_cells(np.ascontiguousarray(px[ask]), fx, cells, active)
+        for k in range(ask.shape[0]):
+            inside[ask[k]] = got[k]
+    status, sl, sg, energy = _particle_slide_kernel(px, pv, pm, reach, R, best_k, best_d,
+                                                    inside, wall_p, wall_n, xn, vn, mn, seg,
+                                                    nrm, move_positions)
+    if status == -1 and sl.shape[0] > 0:
+        for k in range(local.shape[0]):
+            for j in range(2):
+                fx[local[k], j] = xn[pos[k], j]
+                fv[local[k], j] = vn[pos[k], j]
+        for a in range(fixed.shape[0]):
+            for j in range(2):
+                if fixed[a, j]:
+                    fv[a, j] = 0.0
+    return status, sl, sg, energy
+
+
+@numba.njit(cache=True)
 def _particle_slide_kernel(px, pv, pm, reach, R, best_k, best_d, inside, wall_p, wall_n,
                            xn, vn, mn, seg, nrm, move_positions):  # pragma: no cover
     """The particle slide-line pass after the search (see ``Simulation._slide_lines``).

@@ -34,6 +34,7 @@ from .interface import (
     _check_masses,
     _particle_contacts,
     _particle_slide_kernel,
+    _particle_slide_pass,
     any_point_within,
     contact_search_radius,
     fe_ghosts,
@@ -53,6 +54,11 @@ from .sph import NeighbourSearch, ParticleSet, SPHOptions, compute_rates
 
 METHODS = ("fe", "sph", "coupled")
 _NO_REACH = np.zeros(0)
+
+
+#: One rank does the particle slide-line pass (search, in-cell test, correction, write-back)
+#: in one compiled call; tests switch it off to compare with the separate steps.
+_ONE_CALL_SLIDE = True
 
 
 class InstabilityError(RuntimeError):
@@ -725,18 +731,28 @@ class Simulation:
             # Centre within its own radius outside the segment, or inside an active cell:
             # the cell test is needed only where the distance does not decide (the same
             # particles on every rank: nodes and particles are replicated here).
-            best_k, best_d, any_hit, ask = _particle_contacts(
-                ps, ks, P.x, self._shifted_pairs(ns), shifted, reach, R, XI_TOL_DEFAULT)
-            if not any_hit:
-                return
-            inside = np.zeros(P.n, dtype=bool)
-            if ask.size:
-                inside[ask] = self._particles_in_cells(ask)
             move = bool(self.settings.slide_positions)
             px, pv = P.x, P.v  # views of the particle buffers, corrected in place
-            status, sl, sg, energy = _particle_slide_kernel(
-                px, pv, P.m, reach, R, best_k, best_d, inside, self._wall_points,
-                self._wall_normals, nodes.x, nodes.v, nodes.m, seg, nrm, move)
+            one_call = self.comm.size == 1 and _ONE_CALL_SLIDE
+            if one_call:  # search, correction and write-back in one compiled call
+                status, sl, sg, energy = _particle_slide_pass(
+                    ps, ks, px, pv, P.m, self._shifted_pairs(ns), shifted, reach, R,
+                    XI_TOL_DEFAULT, fe.x, fe.v, fe.cells, fe.active, fe.fixed,
+                    self._wall_points, self._wall_normals, nodes.x, nodes.v, nodes.m, seg,
+                    nrm, move, exchange.local, exchange.pos)
+                if status == -3:
+                    return
+            else:
+                best_k, best_d, any_hit, ask = _particle_contacts(
+                    ps, ks, P.x, self._shifted_pairs(ns), shifted, reach, R, XI_TOL_DEFAULT)
+                if not any_hit:
+                    return
+                inside = np.zeros(P.n, dtype=bool)
+                if ask.size:
+                    inside[ask] = self._particles_in_cells(ask)
+                status, sl, sg, energy = _particle_slide_kernel(
+                    px, pv, P.m, reach, R, best_k, best_d, inside, self._wall_points,
+                    self._wall_normals, nodes.x, nodes.v, nodes.m, seg, nrm, move)
             if status >= 0:  # a massless point: report it as slide_line_apply does
                 xs = P.x[sl] - reach[sl, None] * nrm[sg]
                 ms = np.where(self._particle_on_wall(sl), np.inf, P.m[sl])
@@ -749,8 +765,9 @@ class Simulation:
                                  f"movable point; pairs 0..{k - 1} were applied")
             if sl.size == 0:
                 return
-            exchange.scatter(fe, nodes.x, nodes.v)
-            fe.v[fe.fixed] = 0.0
+            if not one_call:  # (one call: written back by the pass)
+                exchange.scatter(fe, nodes.x, nodes.v)
+                fe.v[fe.fixed] = 0.0
             self.booked_particles["slide_line"] += float(energy.sum())
             self.slide_line_pairs += int(sl.size)
 

@@ -280,6 +280,28 @@ def test_taylor_coupled_parallel_equals_serial():
 PARTICLE_STAGES = ("sph_rates", "neighbours", "ghosts", "slide_lines")
 
 
+def test_one_call_slide_pass_equals_separate_steps(monkeypatch):
+    """The one-rank slide-line pass in one compiled call (search, in-cell test, correction,
+    write-back into the FE nodes) leaves the coupled Taylor run where the separate steps
+    leave it, bit for bit, after pairs have been corrected."""
+    import fesph_fenicsx.solver as solver
+
+    comm = MPI.COMM_WORLD
+    out = []
+    for one_call in (True, False):
+        monkeypatch.setattr(solver, "_ONE_CALL_SLIDE", one_call)
+        sim = Simulation(taylor_scene(comm, 1), Settings(method="coupled", end_time=6e-6,
+                                                          rest_fraction=None))
+        sim.run()
+        out.append((sim.particles.x.copy(), sim.particles.v.copy(), sim.fe.x.copy(),
+                    sim.fe.v.copy(), sim.slide_line_pairs, sim.booked_particles["slide_line"]))
+    a, b = out
+    assert a[4] == b[4] > 0
+    assert a[5] == b[5]
+    for u, w in zip(a[:4], b[:4]):
+        assert u.shape == w.shape and np.array_equal(u, w)
+
+
 def test_fe_run_has_no_particle_stages():
     """An FE-only run never enters a particle or coupling stage."""
     calls = taylor_run(MPI.COMM_WORLD, "fe")["calls"]
