@@ -264,6 +264,7 @@ class Simulation:
                                             skin=settings.sph.skin, comm=self.comm)
         self.a_particles = np.zeros((0, 2))
         self._ppar: PointParameters | None = None
+        self._radius_key: tuple[int, int] | None = None  # particle_radius() cache
         if settings.method == "sph":
             with self.timers("setup"):
                 self._all_cells_to_particles()
@@ -306,8 +307,21 @@ class Simulation:
         return self.particles if self.particles.n and self.comm.rank == 0 else None
 
     def particle_radius(self) -> np.ndarray:
-        """Half the particle spacing, h₀/(2 h_factor) (m): the particle's reach to a wall."""
-        return 0.5 * self.particles.h0 / self.settings.h_factor
+        """Half the particle spacing, h₀/(2 h_factor) (m): the particle's reach to a wall.
+        Read-only, kept until the particle set changes (h₀ is fixed per particle)."""
+        P = self.particles
+        key = (P.n, P.next_id)
+        if self._radius_key != key:
+            r = 0.5 * P.h0 / self.settings.h_factor
+            r.flags.writeable = False
+            self._radius, self._radius_max = r, float(r.max(initial=0.0))
+            self._radius_key = key
+        return self._radius
+
+    def _particle_radius_max(self) -> float:
+        """The largest :meth:`particle_radius` (m; 0 without particles)."""
+        self.particle_radius()
+        return self._radius_max
 
     # -- reductions (collective) --------------------------------------------------------
     def _any_rank(self, flag) -> bool:
@@ -601,7 +615,7 @@ class Simulation:
             on |= (x - np.asarray(w.point)) @ np.asarray(w.normal) <= self._wall_tol
         if P.n:
             on |= any_point_within(np.ascontiguousarray(x), P.x,
-                                   float(2.0 * self.particle_radius().max()))
+                                   2.0 * self._particle_radius_max())
         surf = np.zeros(fe.n_nodes, dtype=bool)
         surf[idx] = on
         return surf
@@ -613,7 +627,7 @@ class Simulation:
         flagged = self._converted_nodes
         if self._contact_gids.size:  # touching another body
             flagged = flagged | np.isin(fe.global_node, self._contact_gids)
-        dist = float(2.0 * self.particle_radius().max()) if P.n else 0.0
+        dist = 2.0 * self._particle_radius_max() if P.n else 0.0
         return sliding_surface_candidates(cells, fe.cells, fe.x, flagged, self._wall_points,
                                           self._wall_normals, self._wall_tol, P.x, dist)
 
@@ -715,7 +729,7 @@ class Simulation:
                 return
             nodes = exchange.gather(fe)
             reach = self.particle_radius()
-            R = float(reach.max())
+            R = self._particle_radius_max()
             # Segments pushed out by the largest radius (each with its own two nodes).
             length, nrm, shifted, mid = shifted_segments(nodes.x, seg, R)
             if not (length > 0.0).all():

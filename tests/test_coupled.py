@@ -302,6 +302,27 @@ def test_one_call_slide_pass_equals_separate_steps(monkeypatch):
         assert u.shape == w.shape and np.array_equal(u, w)
 
 
+def test_particle_radius_follows_the_particle_set():
+    """Simulation.particle_radius() is kept between steps but always equals h₀/(2 h_factor)
+    of the current particles (new ones included) and cannot be written into."""
+    sim = Simulation(taylor_scene(MPI.COMM_WORLD, 1), Settings(method="coupled",
+                                                                end_time=4e-6,
+                                                                rest_fraction=None))
+    counts = set()
+
+    def check(sim):
+        P = sim.particles
+        r = sim.particle_radius()
+        assert np.array_equal(r, 0.5 * P.h0 / sim.settings.h_factor)
+        assert sim._particle_radius_max() == (r.max() if P.n else 0.0)
+        counts.add(P.n)
+
+    sim.run(callback=check)
+    assert len(counts) > 2  # particles were added during the run
+    with pytest.raises(ValueError):
+        sim.particle_radius()[0] = 1.0
+
+
 def test_fe_run_has_no_particle_stages():
     """An FE-only run never enters a particle or coupling stage."""
     calls = taylor_run(MPI.COMM_WORLD, "fe")["calls"]
