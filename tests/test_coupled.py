@@ -287,6 +287,9 @@ def test_one_call_slide_pass_equals_separate_steps(monkeypatch):
     import fesph_fenicsx.solver as solver
 
     comm = MPI.COMM_WORLD
+    if comm.size > 1:  # (and the mesh partition, so the local arrays, can differ per run)
+        pytest.skip("the one-call pass is the one-rank path: under mpirun both runs take "
+                    "the separate steps")
     out = []
     for one_call in (True, False):
         monkeypatch.setattr(solver, "_ONE_CALL_SLIDE", one_call)
