@@ -1005,12 +1005,13 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
         acc = np.empty((n, 14))
         _pack_sums(A, Gv, Fs, Fv, es, ev, acc, True)
         gs = np.zeros((3, 2))  # Gs of the current i (corrected form)
-        cur = -1
+        cur = -2  # the point whose sums are in the locals (-2: none yet; -1 ends the loop)
         a00 = a01 = a10 = a11 = v00 = v01 = v10 = v11 = 0.0  # A, Gv of the current i
         fs0 = fs1 = fv0 = fv1 = esa = eva = 0.0  # Fs, Fv, es, ev of the current i
         xa0 = xa1 = ha = Va = ma = ra = ca = va0 = va1 = sa0 = sa1 = sa2 = 0.0  # its inputs
-        for k in range(pi.shape[0]):
-            a = pi[k]
+        n_pairs = pi.shape[0]
+        for k in range(n_pairs + 1):
+            a = pi[k] if k < n_pairs else -1  # -1 past the last pair: write the last point
             if a != cur:
                 if cur >= 0:  # write the finished point back
                     acc[cur, 0], acc[cur, 1], acc[cur, 2], acc[cur, 3] = a00, a01, a10, a11
@@ -1020,6 +1021,8 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
                     if corrected:
                         for c in range(3):
                             Gs[cur, c, 0], Gs[cur, c, 1] = gs[c, 0], gs[c, 1]
+                if a < 0:
+                    break
                 cur = a
                 a00, a01, a10, a11 = acc[a, 0], acc[a, 1], acc[a, 2], acc[a, 3]
                 v00, v01, v10, v11 = acc[a, 4], acc[a, 5], acc[a, 6], acc[a, 7]
@@ -1127,14 +1130,6 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
                 # whole pair work, so the pair's force and reaction do no unbooked work.
                 esa += mb * wE
                 eva += mb * wV
-        if cur >= 0:
-            acc[cur, 0], acc[cur, 1], acc[cur, 2], acc[cur, 3] = a00, a01, a10, a11
-            acc[cur, 4], acc[cur, 5], acc[cur, 6], acc[cur, 7] = v00, v01, v10, v11
-            acc[cur, 8], acc[cur, 9], acc[cur, 10], acc[cur, 11] = fs0, fs1, fv0, fv1
-            acc[cur, 12], acc[cur, 13] = esa, eva
-            if corrected:
-                for c in range(3):
-                    Gs[cur, c, 0], Gs[cur, c, 1] = gs[c, 0], gs[c, 1]
         _pack_sums(A, Gv, Fs, Fv, es, ev, acc, False)
         return n_active
 
