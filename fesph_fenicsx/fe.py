@@ -320,11 +320,16 @@ class FESolid:
 
     def node_mean(self, field: Array, cells: npt.ArrayLike | None = None) -> Array:
         """Mean over each cell's three nodes of a nodal field (k, 2), e.g. the centroid of
-        x; all cells, or the cells ``cells`` (indices). Compiled for (n, 2) float fields."""
-        if field.ndim == 2 and field.shape[1] == 2 and field.dtype == np.float64:
-            which = np.arange(self.n_cells) if cells is None else np.asarray(cells)
-            which = np.flatnonzero(which) if which.dtype == bool else which.astype(np.int64)
-            return _node_mean_kernel(field, self.cells, which)
+        x; all cells, or the cells ``cells`` (indices or a mask). Compiled for (n_nodes, 2)
+        float fields and valid cells; anything else goes the NumPy way (and its errors)."""
+        which = np.arange(self.n_cells) if cells is None else np.asarray(cells)
+        if which.dtype == bool and which.shape == (self.n_cells,):
+            which = np.flatnonzero(which)
+        if (field.shape == (self.n_nodes, 2) and field.dtype == np.float64
+                and which.ndim == 1 and which.dtype.kind in "iu"
+                and (which.size == 0 or (which.min() >= -self.n_cells
+                                         and which.max() < self.n_cells))):
+            return _node_mean_kernel(field, self.cells, which.astype(np.int64))
         c = self.cells if cells is None else self.cells[cells]
         return (field[c[:, 0]] + field[c[:, 1]] + field[c[:, 2]]) / 3.0
 

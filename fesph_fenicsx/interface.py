@@ -849,11 +849,14 @@ def any_point_within(q, pts, dist):  # pragma: no cover
     """For each query point q[i]: is some point of ``pts`` closer than ``dist`` (m)?
 
     A few points are tested directly. Otherwise the points are binned (a counting sort) in
-    square cells of side ≥ ``dist`` (widened until there are at most ~4 cells a point) and
-    each query looks at the 3 × 3 cells around its own: O(q + pts + matches), whatever the
-    shape of the cloud (a sweep along one coordinate degrades to O(q · pts) when the points
-    crowd into a strip, as the particles of a crater do along the axis). Points with a
-    non-finite coordinate fall back to that sweep (:func:`_any_point_within_sweep`)."""
+    square cells of side a hair over ``dist`` (so a point within ``dist`` is never two cells
+    away after rounding) and each query looks at the 3 × 3 cells around its own:
+    O(q + pts + matches) for a cloud that fills its bounding box, strip-like or not (a
+    sweep along one coordinate degrades to O(q · pts) when the points crowd into a strip,
+    as the particles of a crater do along the axis). Where that grid would need more than
+    ~4 cells a point (``dist`` small against the spacing, or a far outlier stretching the
+    box) the sweep (:func:`_any_point_within_sweep`) is used, and likewise for points
+    with a non-finite coordinate."""
     k, m = q.shape[0], pts.shape[0]
     out = np.zeros(k, dtype=np.bool_)
     if k == 0 or m == 0 or not dist > 0.0:
@@ -871,9 +874,9 @@ def any_point_within(q, pts, dist):  # pragma: no cover
     y0, y1 = pts[:, 1].min(), pts[:, 1].max()
     if not (np.isfinite(x0) and np.isfinite(x1) and np.isfinite(y0) and np.isfinite(y1)):
         return _any_point_within_sweep(q, pts, dist)
-    side = dist
-    while ((x1 - x0) / side + 1.0) * ((y1 - y0) / side + 1.0) > 4.0 * m + 16.0:
-        side *= 2.0
+    side = dist * (1.0 + 1e-9)
+    if ((x1 - x0) / side + 1.0) * ((y1 - y0) / side + 1.0) > 4.0 * m + 16.0:
+        return _any_point_within_sweep(q, pts, dist)
     nx, ny = int((x1 - x0) / side) + 1, int((y1 - y0) / side) + 1
     bin_of = np.empty(m, dtype=np.int64)
     start = np.zeros(nx * ny + 1, dtype=np.int64)

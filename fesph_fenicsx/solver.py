@@ -308,7 +308,9 @@ class Simulation:
 
     def particle_radius(self) -> np.ndarray:
         """Half the particle spacing, h₀/(2 h_factor) (m): the particle's reach to a wall.
-        Read-only, kept until the particle set changes (h₀ is fixed per particle)."""
+        Read-only, kept until particles are added or removed: h₀ is fixed per particle
+        once appended (nothing writes ``ParticleSet.h0`` afterwards; code that does must
+        not rely on this cache)."""
         P = self.particles
         key = (P.n, P.next_id)
         if self._radius_key != key:

@@ -290,6 +290,10 @@ def test_node_mean_kernel_matches_numpy(fe):
     assert np.array_equal(fe.node_mean(scalar),
                           (scalar[c[:, 0]] + scalar[c[:, 1]] + scalar[c[:, 2]]) / 3.0)
     assert np.array_equal(fe.centroid(), fe.node_mean(fe.x))
+    with pytest.raises(IndexError):  # bad cells still fail as NumPy indexing does
+        fe.node_mean(field, np.array([fe.n_cells]))
+    with pytest.raises(IndexError):
+        fe.node_mean(field, np.ones(fe.n_cells + 1, dtype=bool))
 
 
 def test_stress_columns_kernel_matches_stress_for_forces(fe):

@@ -295,6 +295,41 @@ def test_any_point_within_binned_matches_sweep_and_brute_force(n_pts):
                                   _any_point_within_sweep(q, bad, 0.02))
 
 
+def test_any_point_within_distance_ties_and_outliers():
+    """Pairs closer than ``dist`` by an ulp or so, whose coordinates round into cells two
+    apart on a grid of side exactly ``dist``, are still found; and a far outlier (which
+    would stretch the grid) changes nothing: the binned search agrees with the sweep."""
+    rng = np.random.default_rng(SEED + 7)
+    ties = 0
+    for trial in range(20000):
+        dist = rng.uniform(0.01, 1.0)
+        x0 = rng.uniform(-1.0, 1.0) if trial % 2 else 0.0
+        k = int(rng.integers(1, 6))
+        p = x0 + (k + 1) * dist
+        for _ in range(int(rng.integers(0, 4))):
+            p = np.nextafter(p, -np.inf)
+        q = p + dist
+        for _ in range(6):
+            if (q - p) ** 2 < dist * dist and np.floor((q - x0) / dist) - k >= 2:
+                break
+            q = np.nextafter(q, -np.inf)
+        if not ((q - p) ** 2 < dist * dist and int((p - x0) / dist) == k
+                and np.floor((q - x0) / dist) - k >= 2):
+            continue
+        ties += 1
+        pts = np.column_stack([np.full(20, x0), np.linspace(10.0, 20.0, 20) * dist])
+        pts[1] = [p, 0.0]
+        qq = np.array([[q, 0.0]])
+        assert any_point_within(qq, pts, dist)[0], (dist, x0, p, q)
+    assert ties > 10  # the construction does reach the rounding case
+    pts = rng.uniform(0.0, 0.01, (3000, 2))
+    q = rng.uniform(-0.001, 0.011, (2000, 2))
+    for far in ([10.0, 0.0], [1.0, 1.0]):
+        cloud = np.vstack([pts, [far]])
+        np.testing.assert_array_equal(any_point_within(q, cloud, 1e-4),
+                                      _any_point_within_sweep(q, cloud, 1e-4))
+
+
 # --------------------------------------------------------------------------------------------
 # GhostSearch in a coupled run
 # --------------------------------------------------------------------------------------------
