@@ -53,7 +53,7 @@ import numpy.typing as npt
 from scipy.spatial import cKDTree
 
 from .constitutive import bulk_sound_speed_point
-from .sph import NU, smoothing_length
+from .sph import NU, _bin_points, _grid_shape, smoothing_length
 from .sph import GhostSet as _GhostSet
 
 Array = npt.NDArray[np.float64]
@@ -404,8 +404,8 @@ def _particle_slide_pass(ps, ks, px, pv, pm, s2, shifted, reach, R, xi_tol, fx, 
     :func:`_particle_contacts`, the in-cell test of the particles it asks about
     (:func:`points_in_active_cells`), :func:`_particle_slide_kernel`, and, when the pairs
     were applied, the gathered nodes written back into the FE arrays ``fx``, ``fv`` (rows
-    ``local`` from ``pos``) with the held components zeroed, as ``NodeExchange.scatter`` and
-    ``fe.v[fe.fixed] = 0`` do. Returns (status, slave particles, segments, energy per
+    ``local`` from ``pos``) with the held components zeroed (:func:`write_back_nodes`).
+    Returns (status, slave particles, segments, energy per
     pair) as the slide kernel does, status −3 for no contact at all (nothing changed)."""
     best_k, best_d, any_hit, ask = _particle_contacts(ps, ks, px, s2, shifted, reach, R,
                                                       xi_tol)
@@ -420,15 +420,23 @@ def _particle_slide_pass(ps, ks, px, pv, pm, s2, shifted, reach, R, xi_tol, fx, 
                                                     inside, wall_p, wall_n, xn, vn, mn, seg,
                                                     nrm, move_positions)
     if status == -1 and sl.shape[0] > 0:
-        for k in range(local.shape[0]):
-            for j in range(2):
-                fx[local[k], j] = xn[pos[k], j]
-                fv[local[k], j] = vn[pos[k], j]
-        for a in range(fixed.shape[0]):
-            for j in range(2):
-                if fixed[a, j]:
-                    fv[a, j] = 0.0
+        write_back_nodes(fx, fv, xn, vn, local, pos, fixed)
     return status, sl, sg, energy
+
+
+@numba.njit(cache=True)
+def write_back_nodes(fx, fv, xn, vn, local, pos, fixed):  # pragma: no cover
+    """Gathered node positions and velocities back into the FE arrays (rows ``local`` from
+    rows ``pos``, as :meth:`NodeExchange.scatter`), then the held components of ``fv``
+    (mask ``fixed``) zeroed: the end of a slide-line correction."""
+    for k in range(local.shape[0]):
+        for j in range(2):
+            fx[local[k], j] = xn[pos[k], j]
+            fv[local[k], j] = vn[pos[k], j]
+    for a in range(fixed.shape[0]):
+        for j in range(2):
+            if fixed[a, j]:
+                fv[a, j] = 0.0
 
 
 @numba.njit(cache=True)
@@ -874,45 +882,31 @@ def any_point_within(q, pts, dist):  # pragma: no cover
     y0, y1 = pts[:, 1].min(), pts[:, 1].max()
     if not (np.isfinite(x0) and np.isfinite(x1) and np.isfinite(y0) and np.isfinite(y1)):
         return _any_point_within_sweep(q, pts, dist)
-    side = dist * (1.0 + 1e-9)
-    if ((x1 - x0) / side + 1.0) * ((y1 - y0) / side + 1.0) > 4.0 * m + 16.0:
+    nx, ny, x0, y0, side = _grid_shape(pts, dist * (1.0 + 1e-9))
+    if float(nx) * float(ny) > 4.0 * m + 16.0:
         return _any_point_within_sweep(q, pts, dist)
-    nx, ny = int((x1 - x0) / side) + 1, int((y1 - y0) / side) + 1
-    bin_of = np.empty(m, dtype=np.int64)
-    start = np.zeros(nx * ny + 1, dtype=np.int64)
-    for p in range(m):
-        b = min(int((pts[p, 0] - x0) / side), nx - 1) * ny + min(int((pts[p, 1] - y0) / side),
-                                                                 ny - 1)
-        bin_of[p] = b
-        start[b + 1] += 1
-    for b in range(nx * ny):
-        start[b + 1] += start[b]
-    fill = start[:-1].copy()
-    order = np.empty(m, dtype=np.int64)
-    for p in range(m):
-        order[fill[bin_of[p]]] = p
-        fill[bin_of[p]] += 1
+    _, _, start, members = _bin_points(pts, nx, ny, x0, y0, side)
     for i in range(k):
         fx, fy = (q[i, 0] - x0) / side, (q[i, 1] - y0) / side
-        if not (-2.0 < fx < nx + 1.0 and -2.0 < fy < ny + 1.0):
-            continue  # farther than one cell (≥ dist) from every point, or not finite
-        cx, cy = int(np.floor(fx)), int(np.floor(fy))
-        found = False
-        for bx in range(max(cx - 1, 0), min(cx + 1, nx - 1) + 1):
-            for by in range(max(cy - 1, 0), min(cy + 1, ny - 1) + 1):
-                b = bx * ny + by
-                for j in range(start[b], start[b + 1]):
-                    p = order[j]
-                    dx, dy = pts[p, 0] - q[i, 0], pts[p, 1] - q[i, 1]
-                    if dx * dx + dy * dy < d2:
-                        found = True
-                        break
-                if found:
-                    break
-            if found:
-                break
-        out[i] = found
+        if -2.0 < fx < nx + 1.0 and -2.0 < fy < ny + 1.0:  # else ≥ one cell (dist) away
+            out[i] = _near_binned(pts, start, members, nx, ny, int(np.floor(fx)),
+                                  int(np.floor(fy)), q[i, 0], q[i, 1], d2)
     return out
+
+
+@numba.njit(cache=True)
+def _near_binned(pts, start, members, nx, ny, cx, cy, qx, qy, d2):  # pragma: no cover
+    """Is a point of ``pts`` in the 3 × 3 cells around (cx, cy) closer than √d2 to
+    (qx, qy)? (The grid of :func:`any_point_within`.)"""
+    for bx in range(max(cx - 1, 0), min(cx + 1, nx - 1) + 1):
+        for by in range(max(cy - 1, 0), min(cy + 1, ny - 1) + 1):
+            b = bx * ny + by
+            for j in range(start[b], start[b + 1]):
+                p = members[j]
+                dx, dy = pts[p, 0] - qx, pts[p, 1] - qy
+                if dx * dx + dy * dy < d2:
+                    return True
+    return False
 
 
 @numba.njit(cache=True)

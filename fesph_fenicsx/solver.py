@@ -47,6 +47,7 @@ from .interface import (
     slide_line_apply,
     sliding_surface_candidates,
     wall_velocity_constraint,
+    write_back_nodes,
 )
 from .materials import PointParameters
 from .scene import Scene
@@ -782,8 +783,8 @@ class Simulation:
             if sl.size == 0:
                 return
             if not one_call:  # (one call: written back by the pass)
-                exchange.scatter(fe, nodes.x, nodes.v)
-                fe.v[fe.fixed] = 0.0
+                write_back_nodes(fe.x, fe.v, nodes.x, nodes.v, exchange.local, exchange.pos,
+                                 fe.fixed)
             self.booked_particles["slide_line"] += float(energy.sum())
             self.slide_line_pairs += int(sl.size)
 

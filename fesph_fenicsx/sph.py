@@ -1259,6 +1259,29 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
         return int((x1 - x0) / side) + 1, int((y1 - y0) / side) + 1, x0, y0, side
 
     @_nb.njit(cache=True)
+    def _bin_points(x, nx, ny, x0, y0, side):  # pragma: no cover
+        """The points in the cells of a :func:`_grid_shape` grid (a counting sort): each
+        point's column and row, and the members of cell c = col·ny + row, in index order,
+        at ``members[start[c]:start[c + 1]]``."""
+        N = x.shape[0]
+        cx = np.empty(N, dtype=np.int64)
+        cy = np.empty(N, dtype=np.int64)
+        start = np.zeros(nx * ny + 1, dtype=np.int64)
+        for k in range(N):
+            cx[k] = int((x[k, 0] - x0) / side)
+            cy[k] = int((x[k, 1] - y0) / side)
+            start[cx[k] * ny + cy[k] + 1] += 1
+        for c in range(nx * ny):
+            start[c + 1] += start[c]
+        fill = start[:-1].copy()
+        members = np.empty(N, dtype=np.int64)
+        for k in range(N):  # in index order: each cell's members are sorted
+            c = cx[k] * ny + cy[k]
+            members[fill[c]] = k
+            fill[c] += 1
+        return cx, cy, start, members
+
+    @_nb.njit(cache=True)
     def _grid_pairs_loop(x, reach, n, side, new, extra, rank, size):  # pragma: no cover
         """Pairs (i, j), i < j, i < n, |xᵢ − xⱼ| < (reachᵢ + reachⱼ)/2, sorted by (i, j).
 
@@ -1273,23 +1296,10 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
         if N == 0 or n == 0:
             return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
         nx, ny, x0, y0, side = _grid_shape(x, side)
-        cx = np.empty(N, dtype=np.int64)
-        cy = np.empty(N, dtype=np.int64)
-        start = np.zeros(nx * ny + 1, dtype=np.int64)
+        cx, cy, start, members = _bin_points(x, nx, ny, x0, y0, side)
         rmax = 0.0
         for k in range(N):
-            cx[k] = int((x[k, 0] - x0) / side)
-            cy[k] = int((x[k, 1] - y0) / side)
-            start[cx[k] * ny + cy[k] + 1] += 1
             rmax = max(rmax, reach[k])
-        for c in range(nx * ny):
-            start[c + 1] += start[c]
-        fill = start[:-1].copy()
-        members = np.empty(N, dtype=np.int64)
-        for k in range(N):  # in index order: each cell's members are sorted
-            c = cx[k] * ny + cy[k]
-            members[fill[c]] = k
-            fill[c] += 1
         pi = np.empty(16 * n + 16, dtype=np.int64)
         pj = np.empty(16 * n + 16, dtype=np.int64)
         buf = np.empty(256, dtype=np.int64)
@@ -1766,12 +1776,13 @@ def compute_rates(particles: ParticleSet, mode: GeometryMode,
                             particles.id)
     # extended arrays
     t1 = time.perf_counter()
-    fused = (_FUSED and opt.backend == "numba" and HAVE_NUMBA and search.comm is None
-             and not opt.artificial_stress > 0.0)
-    if fused:  # steps 2-4 in one compiled call (the same kernels as below)
+    compiled = opt.backend == "numba" and HAVE_NUMBA
+    if compiled:  # the ghost arguments of the compiled loops
         gf = _NO_GHOST_FIELDS if g is None else (
             xg, _f64c(g.v), hg, _f64c(g.m), _f64c(g.rho), _f64c(g.c), _f64c(g.sdev),
             _f64c(g.p), _f64c(g.q))
+    if _FUSED and compiled and search.comm is None and not opt.artificial_stress > 0.0:
+        # steps 2-4 in one compiled call (the same kernels as below)
         D, Wsp, L, drho, dv, de, ev, bad, ghost_force, n_pairs = _rates_loop(
             x, v, h, particles.m, rho, particles.c, particles.sdev, particles.p, particles.q,
             *gf, search.mirror_real, search.mirror_ghost, axi, float(opt.r_min_factor),
@@ -1786,10 +1797,7 @@ def compute_rates(particles: ParticleSet, mode: GeometryMode,
                      n_ghosts=ng, rebuilt=rebuilt,
                      timings={"neighbours": t1 - t0, "extend": 0.0, "pair_sums": t2 - t1,
                               "finish": 0.0, "total": t2 - t0})
-    if opt.backend == "numba" and HAVE_NUMBA:
-        gf = _NO_GHOST_FIELDS if g is None else (
-            xg, _f64c(g.v), hg, _f64c(g.m), _f64c(g.rho), _f64c(g.c), _f64c(g.sdev),
-            _f64c(g.p), _f64c(g.q))
+    if compiled:
         xe, ve, he, Ve, rhoe, ce, se, mpe, sig = _extend_loop(
             x, v, h, particles.m, rho, particles.c, particles.sdev, particles.p, particles.q,
             *gf, search.mirror_real, search.mirror_ghost, axi, float(opt.r_min_factor))
