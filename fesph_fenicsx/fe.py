@@ -17,7 +17,7 @@ import numpy.typing as npt
 import ufl
 
 from . import _dolfinx
-from .constitutive import PointState, bulk_sound_speed_point
+from .constitutive import PointState, _update_kernel, bulk_sound_speed_point
 from .materials import Material, PointParameters
 from .scene import BC_KINDS, Scene
 
@@ -55,15 +55,27 @@ def _area_kernel(x, cells, orientation):
 
 
 @numba.njit(cache=True, error_model="numpy")
+def _cell_volume(x, cells, axisymmetric, k) -> float:
+    """Volume of cell k: 2π r_c |A| (a ring) in axisymmetric mode, |A| otherwise."""
+    a = 0.5 * abs(_area2(x, cells, k))
+    if axisymmetric:
+        rc = (x[cells[k, 0], 0] + x[cells[k, 1], 0] + x[cells[k, 2], 0]) / 3.0
+        a = _TWO_PI * rc * a
+    return a
+
+
+@numba.njit(cache=True, error_model="numpy")
 def _volume_kernel(x, cells, axisymmetric):
     out = np.empty(cells.shape[0])
     for k in range(cells.shape[0]):
-        a = 0.5 * abs(_area2(x, cells, k))
-        if axisymmetric:
-            rc = (x[cells[k, 0], 0] + x[cells[k, 1], 0] + x[cells[k, 2], 0]) / 3.0
-            a = _TWO_PI * rc * a
-        out[k] = a
+        out[k] = _cell_volume(x, cells, axisymmetric, k)
     return out
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _abs_area(x, cells, orientation, k) -> float:
+    """|A| of cell k in its reference orientation, m²."""
+    return abs(0.5 * orientation[k] * _area2(x, cells, k))
 
 
 @numba.njit(cache=True, error_model="numpy")
@@ -75,7 +87,7 @@ def _altitude(x, cells, orientation, k) -> tuple[float, float]:
         dx = x[j, 0] - x[i, 0]
         dy = x[j, 1] - x[i, 1]
         longest2 = max(longest2, dx * dx + dy * dy)
-    area = abs(0.5 * orientation[k] * _area2(x, cells, k))
+    area = _abs_area(x, cells, orientation, k)
     return 2.0 * area / math.sqrt(longest2), area
 
 
@@ -91,13 +103,16 @@ def _lengths_kernel(x, cells, orientation):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _velocity_gradient_kernel(x, v, cells, axisymmetric):
+def _velocity_gradient_into(x, v, cells, axisymmetric, D, W):
+    """D and W of every cell into (n, 3, 3) buffers (all nine entries written)."""
     n = cells.shape[0]
-    D = np.zeros((n, 3, 3))
-    W = np.zeros((n, 3, 3))
     g = np.empty((3, 2))
     L = np.empty((2, 2))
     for k in range(n):
+        for i in range(3):
+            for j in range(3):
+                D[k, i, j] = 0.0
+                W[k, i, j] = 0.0
         area2 = _area2(x, cells, k)
         for a in range(3):
             b = cells[k, (a + 1) % 3]
@@ -116,6 +131,16 @@ def _velocity_gradient_kernel(x, v, cells, axisymmetric):
             i0, i1, i2 = cells[k, 0], cells[k, 1], cells[k, 2]
             D[k, 2, 2] = ((v[i0, 0] + v[i1, 0] + v[i2, 0]) / 3.0
                           / ((x[i0, 0] + x[i1, 0] + x[i2, 0]) / 3.0))
+
+
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _velocity_gradient_kernel(x, v, cells, axisymmetric):
+    n = cells.shape[0]
+    D = np.empty((n, 3, 3))
+    W = np.empty((n, 3, 3))
+    _velocity_gradient_into(x, v, cells, axisymmetric, D, W)
     return D, W
 
 
@@ -141,34 +166,73 @@ def _stable_time_step_kernel(x, cells, orientation, active, rho, p, rho0, c0, s,
 
 
 @numba.njit(cache=True, error_model="numpy")
+def _kinematics_into(x_old, x_new, v, cells, orientation, axisymmetric, D, W, trD, area):
+    """D, W at the mid-step geometry, tr D, and the areas at x_new, into buffers."""
+    x_mid = 0.5 * (x_old + x_new)
+    _velocity_gradient_into(x_mid, v, cells, axisymmetric, D, W)
+    for k in range(cells.shape[0]):
+        trD[k] = D[k, 0, 0] + D[k, 1, 1] + D[k, 2, 2]
+        area[k] = 0.5 * orientation[k] * _area2(x_new, cells, k)
+
+
+@numba.njit(cache=True, error_model="numpy")
 def _kinematics_kernel(x_old, x_new, v, cells, orientation, axisymmetric):
     """D, W at the mid-step geometry, tr D, and the areas at x_new (see FESolid.kinematics)."""
-    x_mid = 0.5 * (x_old + x_new)
-    D, W = _velocity_gradient_kernel(x_mid, v, cells, axisymmetric)
     n = cells.shape[0]
+    D = np.empty((n, 3, 3))
+    W = np.empty((n, 3, 3))
     trD = np.empty(n)
-    for k in range(n):
-        trD[k] = D[k, 0, 0] + D[k, 1, 1] + D[k, 2, 2]
-    return D, W, trD, _area_kernel(x_new, cells, orientation)
+    area = np.empty(n)
+    _kinematics_into(x_old, x_new, v, cells, orientation, axisymmetric, D, W, trD, area)
+    return D, W, trD, area
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _density_viscosity_into(x_new, cells, orientation, axisymmetric, active, cell_mass, rho,
+                            p, rho0, c0, s, gamma0, trD, Cq, Cl, rho_new, q):
+    """ρⁿ⁺¹ of the active cells (the others keep ρ) and the bulk viscosity q of §2.3 with
+    l = √A at x_new and c_b of the state, into buffers."""
+    for k in range(cells.shape[0]):
+        vol = _cell_volume(x_new, cells, axisymmetric, k)
+        vk = vol if not vol < 1e-300 else 1e-300  # NaN passes, as with np.maximum
+        rho_new[k] = cell_mass[k] / vk if active[k] else rho[k]
+        q[k] = 0.0
+        if trD[k] < 0.0:
+            lq = math.sqrt(_abs_area(x_new, cells, orientation, k))
+            cb = bulk_sound_speed_point(rho[k], p[k], rho0[k], c0[k], s[k], gamma0[k])
+            q[k] = rho_new[k] * lq * (Cq * Cq * lq * trD[k] * trD[k] - Cl * cb * trD[k])
 
 
 @numba.njit(cache=True, error_model="numpy")
 def _density_viscosity_kernel(x_new, cells, orientation, axisymmetric, active, cell_mass, rho,
                               p, rho0, c0, s, gamma0, trD, Cq, Cl):
-    """ρⁿ⁺¹ of the active cells (the others keep ρ) and the bulk viscosity q of §2.3 with
-    l = √A at x_new and c_b of the state (see FESolid.density_and_viscosity)."""
-    vol = _volume_kernel(x_new, cells, axisymmetric)
-    lq = _lengths_kernel(x_new, cells, orientation)[1]
+    """ρⁿ⁺¹ and q (see FESolid.density_and_viscosity)."""
     n = cells.shape[0]
     rho_new = np.empty(n)
-    q = np.zeros(n)
-    for k in range(n):
-        vk = vol[k] if not vol[k] < 1e-300 else 1e-300  # NaN passes, as with np.maximum
-        rho_new[k] = cell_mass[k] / vk if active[k] else rho[k]
-        if trD[k] < 0.0:
-            cb = bulk_sound_speed_point(rho[k], p[k], rho0[k], c0[k], s[k], gamma0[k])
-            q[k] = rho_new[k] * lq[k] * (Cq * Cq * lq[k] * trD[k] * trD[k] - Cl * cb * trD[k])
+    q = np.empty(n)
+    _density_viscosity_into(x_new, cells, orientation, axisymmetric, active, cell_mass, rho,
+                            p, rho0, c0, s, gamma0, trD, Cq, Cl, rho_new, q)
     return rho_new, q
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _cell_update_kernel(x_old, x_new, v, cells, orientation, axisymmetric, active, cell_mass,
+                        area0, rho, e, p, sdev, eps_p, q_state, rho0, c0, s, gamma0, G, Y0, dt,
+                        Cq, Cl, no_failed, D, W, trD, area, rho_new, q) -> int:
+    """The FE cells' step in one pass: :func:`_kinematics_into`, the inverted-cell test,
+    :func:`_density_viscosity_into` and the constitutive update (``_update_kernel``).
+    Returns 0; 1 if an active cell has inverted (area ratio ≤ 0), 2 if a density is past
+    the EOS limit: then the state is unchanged."""
+    _kinematics_into(x_old, x_new, v, cells, orientation, axisymmetric, D, W, trD, area)
+    for k in range(cells.shape[0]):
+        if active[k] and area[k] / area0[k] <= 0.0:
+            return 1
+    _density_viscosity_into(x_new, cells, orientation, axisymmetric, active, cell_mass, rho,
+                            p, rho0, c0, s, gamma0, trD, Cq, Cl, rho_new, q)
+    if _update_kernel(rho, e, p, sdev, eps_p, q_state, rho_new, D, W, dt, q, no_failed, rho0,
+                      c0, s, gamma0, G, Y0) >= 0:
+        return 2
+    return 0
 
 
 @numba.njit(cache=True, error_model="numpy")
@@ -211,6 +275,9 @@ def _predict_velocity_kernel(v_old, f, inv_mass, dt_avg, fixed_flat, node_active
     for k in range(fixed_flat.shape[0]):
         flat[fixed_flat[k]] = 0.0
     return v
+
+
+_NO_FAILED = np.zeros(0, dtype=np.bool_)
 
 
 def _f64(a) -> Array:
@@ -379,6 +446,31 @@ class FESolid:
             np.ascontiguousarray(self.active), self.cell_mass, _f64(st.rho), _f64(st.p),
             par.rho0, par.c0, par.s, par.gamma0, _f64(trD),
             float(Cq), float(Cl))
+
+    def update_cells(self, x_old: Array, dt: float, Cq: float, Cl: float) -> tuple[int, Array]:
+        """The cells' step in one compiled call, for a run without erosion: what
+        :meth:`kinematics` (x_new = :attr:`x`), the inverted-cell test,
+        :meth:`density_and_viscosity` and ``constitutive.update`` do one after the other,
+        without their arrays crossing into Python.
+
+        Returns (status, tr D): status 0 if the state was advanced; 1 if an active cell has
+        inverted, 2 if a density is past the EOS limit, and then the state is unchanged (the
+        caller takes the separate stages, which report it). tr D is a buffer that the next
+        call overwrites.
+        """
+        n = self.n_cells
+        buf = getattr(self, "_cell_buffers", None)
+        if buf is None:
+            buf = self._cell_buffers = (np.empty((n, 3, 3)), np.empty((n, 3, 3)),
+                                        *(np.empty(n) for _ in range(4)))
+        D, W, trD, area, rho_new, q = buf
+        st, par = self.state, self.par
+        status = _cell_update_kernel(
+            _f64(x_old), _f64(self.x), _f64(self.v), self.cells, self.orientation,
+            self.axisymmetric, self.active, self.cell_mass, self.area0, st.rho, st.e, st.p,
+            st.sdev, st.eps_p, st.q, par.rho0, par.c0, par.s, par.gamma0, par.G, par.Y0,
+            float(dt), float(Cq), float(Cl), _NO_FAILED, D, W, trD, area, rho_new, q)
+        return int(status), trD
 
     def stable_time_step(self, trD: Array, Cq: float, Cl: float) -> float:
         """Local CFL limit (s, before the Courant number) over the active cells (§2.3, §3.1).

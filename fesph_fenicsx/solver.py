@@ -539,6 +539,13 @@ class Simulation:
     def _fe_update(self, dt) -> None:
         """Strain rate at the mid-step geometry, density, viscosity, constitutive update."""
         fe, s = self.fe, self.settings
+        if not s.erode:
+            with self.timers("constitutive"):  # strain rate included
+                status, self._trD = fe.update_cells(self._x_old, dt, s.Cq, s.Cl)
+            if status == 0:
+                return
+            # An inverted cell or a density past the EOS limit (the state is unchanged):
+            # the separate stages below report it.
         x_new, v = fe.x, fe.v
         with self.timers("strain_rate"):
             D, W, self._trD, area = fe.kinematics(self._x_old, x_new, v)

@@ -273,6 +273,57 @@ def test_fused_kinematics_and_density_match_their_parts(fe):
     np.testing.assert_allclose(q, q_ref, rtol=1e-15, atol=0.0)
 
 
+def test_update_cells_equals_the_separate_stages(fe):
+    """FESolid.update_cells (kinematics, inverted-cell test, density, viscosity and the
+    constitutive update in one compiled call) advances the state bit for bit as the separate
+    stages do, on a moved and compressed mesh with some cells deactivated; with an inverted
+    active cell or a density past the EOS limit it reports it and leaves the state alone."""
+    import copy
+
+    from fesph_fenicsx import constitutive
+
+    rng = np.random.default_rng(57 + fe.comm.rank)
+    x_old = fe.x.copy()
+    fe.x = x_old * (1.0 - 0.05 * rng.uniform(size=fe.x.shape)) + 1e-6
+    fe.v = rng.standard_normal(fe.x.shape) * 100.0
+    fe.state.rho[:] = fe.par.rho0 * rng.uniform(0.98, 1.1, fe.n_cells)
+    fe.state.p[:] = rng.uniform(-1e8, 1e9, fe.n_cells)
+    set_random_stress(fe, 5, scale=3e8)
+    fe.active[::4] = False
+    dt, Cq, Cl = 2e-8, 1.5, 0.06
+    start = copy.deepcopy(fe.state)
+
+    D, W, trD_ref, _ = fe.kinematics(x_old, fe.x, fe.v)
+    rho_new, q = fe.density_and_viscosity(fe.x, trD_ref, Cq, Cl)
+    constitutive.update(fe.state, rho_new, D, W, dt, fe.par, q)
+    ref = copy.deepcopy(fe.state)
+    assert (ref.eps_p > start.eps_p).any()  # some cells yield: the return is exercised
+
+    fe.state = copy.deepcopy(start)
+    status, trD = fe.update_cells(x_old, dt, Cq, Cl)
+    assert status == 0 and np.array_equal(trD, trD_ref)
+    for f in ref.FIELDS:
+        assert np.array_equal(getattr(fe.state, f), getattr(ref, f)), f
+
+    def unchanged():
+        return all(np.array_equal(getattr(fe.state, f), getattr(start, f)) for f in ref.FIELDS)
+
+    # An inverted active cell (its first node pushed across the opposite edge).
+    fe.state = copy.deepcopy(start)
+    c = int(np.flatnonzero(fe.active)[0])
+    a, b, d = fe.cells[c]
+    x_bad = fe.x.copy()
+    fe.x[a] = 2.0 * (0.5 * (fe.x[b] + fe.x[d])) - fe.x[a]
+    assert fe.update_cells(x_old, dt, Cq, Cl)[0] == 1 and unchanged()
+    fe.x = x_bad
+
+    # A density past the Mie-Grueneisen limit (a cell squeezed to 1 % of its volume).
+    fe.state = copy.deepcopy(start)
+    fe.cell_mass = fe.cell_mass.copy()
+    fe.cell_mass[c] *= 100.0
+    assert fe.update_cells(x_old, dt, Cq, Cl)[0] == 2 and unchanged()
+
+
 def test_node_mean_kernel_matches_numpy(fe):
     """FESolid.node_mean (compiled for (n, 2) float fields) gives bit for bit the NumPy
     expression, for all cells, an index list and a boolean mask, and other fields go the
