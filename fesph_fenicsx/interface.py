@@ -1209,20 +1209,23 @@ class GhostSearch:
             self._n_particles = -1
             self.cells = np.zeros(0, dtype=np.int64)
             return self.cells
-        h_cell = _max_cell_h(fe.area0, fe.par.rho0, fe.state.rho, fe.active, float(h_factor),
-                             NU[fe.scene.mode]) * (1.0 + 1e-12)  # its ulps vs NumPy's h
-        reach = support * 0.5 * (float(P.h.max()) + h_cell)
         n0 = self._n_particles
         known = (n0 > 0 and P.n >= n0
                  and (int(P.id[0]), int(P.id[n0 - 1])) == self._ids)  # old ones in front
         if known:
             if P.n > n0:
                 self._append(fe, P, n0)
-            keep = fe.active[self.cells]
-            if not keep.all():
-                self.cells = self.cells[keep]
-            if 2.0 * self._displacement(fe, P) + self._d_ext + reach <= self._radius:
+            reach, all_active, fits = _ghost_list_test(
+                self.cells, fe.active, fe.area0, fe.par.rho0, fe.state.rho, float(h_factor),
+                NU[fe.scene.mode], P.h, float(support), P.x, self._xp0, fe.x, self._xn0,
+                self._d_ext, self._radius)
+            if not all_active:
+                self.cells = self.cells[fe.active[self.cells]]
+            if fits:
                 return self.cells
+        else:
+            reach = _ghost_reach(fe.area0, fe.par.rho0, fe.state.rho, fe.active,
+                                 float(h_factor), NU[fe.scene.mode], P.h, float(support))
         act = np.flatnonzero(fe.active)
         self._radius = (1.0 + self.skin) * reach
         xc = fe.node_mean(fe.x, act)
@@ -1251,8 +1254,29 @@ class GhostSearch:
         self._ids = (int(P.id[0]), int(P.id[P.n - 1]))
         self.n_appends += 1
 
-    def _displacement(self, fe, P) -> float:
-        return max(_max_displacement(P.x, self._xp0), _max_displacement(fe.x, self._xn0))
+
+
+@numba.njit(cache=True)
+def _ghost_reach(area0, rho0, rho, active, h_factor, nu, hp, support):  # pragma: no cover
+    """The ghost list's reach κ (max h_particle + max h_cell)/2, m (the largest cell h with
+    a hair of margin for its ulps against NumPy's h)."""
+    h_cell = _max_cell_h(area0, rho0, rho, active, h_factor, nu) * (1.0 + 1e-12)
+    return support * 0.5 * (hp.max() + h_cell)
+
+
+@numba.njit(cache=True)
+def _ghost_list_test(cells, active, area0, rho0, rho, h_factor, nu, hp, support, xp, xp0, xn,
+                     xn0, d_ext, radius):  # pragma: no cover
+    """:meth:`GhostSearch.update`'s reuse test in one call: (reach, whether every listed
+    cell is still active, whether 2 d_max + d_ext + reach ≤ R)."""
+    reach = _ghost_reach(area0, rho0, rho, active, h_factor, nu, hp, support)
+    all_active = True
+    for k in range(cells.shape[0]):
+        if not active[cells[k]]:
+            all_active = False
+            break
+    d = max(_max_displacement(xp, xp0), _max_displacement(xn, xn0))
+    return reach, all_active, 2.0 * d + d_ext + reach <= radius
 
 
 @numba.njit(cache=True)
@@ -1270,12 +1294,19 @@ def _max_cell_h(area0, rho0, rho, active, h_factor, nu):  # pragma: no cover
     return out ** (1.0 / nu)
 
 
+#: Rows of the scalar-field block that :func:`_ghost_fields` returns.
+_GF_M, _GF_RHO, _GF_C, _GF_P, _GF_Q, _GF_H0, _GF_RATIO = range(7)
+
+
 @numba.njit(cache=True)
 def _ghost_fields(x, v, cells, cand, active, cell_mass, rho, p, q, sdev, rho0, c0, s,
-                  gamma0):  # pragma: no cover
+                  gamma0, area0, h_factor):  # pragma: no cover
     """The active cells of ``cand`` (in that order) as ghost particles, in one pass: their
-    index, node-mean position and velocity, mass, density, bulk sound speed, deviator, p
-    and q (h and the ids are the caller's, see :func:`fe_ghosts`)."""
+    index, node-mean position and velocity, deviator, and a (7, k) block whose rows
+    (contiguous, see the ``_GF_*`` indices) are mass, density, bulk sound speed, p, q and
+    the two factors of eq. (2), h₀ = h_factor √A₀ and ρ₀/ρ (the power is the caller's, in
+    NumPy: see :func:`_cell_h`). Few arrays cross back into Python: each costs a
+    microsecond."""
     k = 0
     for i in range(cand.shape[0]):
         if active[cand[i]]:
@@ -1283,12 +1314,8 @@ def _ghost_fields(x, v, cells, cand, active, cell_mass, rho, p, q, sdev, rho0, c
     c = np.empty(k, dtype=np.int64)
     xg = np.empty((k, 2))
     vg = np.empty((k, 2))
-    mg = np.empty(k)
-    rg = np.empty(k)
-    cg = np.empty(k)
     sg = np.empty((k, 3, 3))
-    pg = np.empty(k)
-    qg = np.empty(k)
+    f = np.empty((7, k))
     i = 0
     for n in range(cand.shape[0]):
         e = cand[n]
@@ -1299,16 +1326,18 @@ def _ghost_fields(x, v, cells, cand, active, cell_mass, rho, p, q, sdev, rho0, c
         for j in range(2):
             xg[i, j] = (x[a, j] + x[b, j] + x[d, j]) / 3.0
             vg[i, j] = (v[a, j] + v[b, j] + v[d, j]) / 3.0
-        mg[i] = cell_mass[e]
-        rg[i] = rho[e]
-        cg[i] = bulk_sound_speed_point(rho[e], p[e], rho0[e], c0[e], s[e], gamma0[e])
+        f[0, i] = cell_mass[e]
+        f[1, i] = rho[e]
+        f[2, i] = bulk_sound_speed_point(rho[e], p[e], rho0[e], c0[e], s[e], gamma0[e])
+        f[3, i] = p[e]
+        f[4, i] = q[e]
+        f[5, i] = h_factor * np.sqrt(area0[e])
+        f[6, i] = rho0[e] / rho[e]
         for r in range(3):
             for t in range(3):
                 sg[i, r, t] = sdev[e, r, t]
-        pg[i] = p[e]
-        qg[i] = q[e]
         i += 1
-    return c, xg, vg, mg, rg, cg, sg, pg, qg
+    return c, xg, vg, sg, f
 
 
 def _cell_h(fe, c: IntArray, h_factor: float) -> Array:
@@ -1327,12 +1356,19 @@ def fe_ghosts(fe, cells: IntArray, h_factor: float):
     has ghosts.
     """
     st, par = fe.state, fe.par
-    c, xg, vg, mg, rg, cg, sg, pg, qg = _ghost_fields(
+    c, xg, vg, sg, f = _ghost_fields(
         fe.x, fe.v, fe.cells, cells, fe.active, fe.cell_mass, st.rho, st.p, st.q, st.sdev,
-        par.rho0, par.c0, par.s, par.gamma0)
+        par.rho0, par.c0, par.s, par.gamma0, fe.area0, float(h_factor))
+    if fe.comm.size == 1:  # nothing to gather; rank 0's ids are the cell indices
+        if not c.size:
+            return None
+        return _GhostSet.of_checked_arrays(
+            x=xg, v=vg, m=f[_GF_M], rho=f[_GF_RHO], h=f[_GF_H0] * f[_GF_RATIO] ** (1.0 / NU[
+                fe.scene.mode]), c=f[_GF_C], sdev=sg, p=f[_GF_P], q=f[_GF_Q], ids=c)
     data = None
     if c.size:
-        data = (xg, vg, mg, rg, _cell_h(fe, c, h_factor), cg, sg, pg, qg,
+        h = f[_GF_H0] * f[_GF_RATIO] ** (1.0 / NU[fe.scene.mode])  # as _cell_h
+        data = (xg, vg, f[_GF_M], f[_GF_RHO], h, f[_GF_C], sg, f[_GF_P], f[_GF_Q],
                 ghost_ids(fe.comm.rank, c))
     parts = [p for p in allgather(fe.comm, data) if p is not None]
     if not parts:

@@ -18,6 +18,8 @@ from fesph_fenicsx.interface import (
     _any_point_within_sweep,
     _cell_h,
     _ghost_fields,
+    _ghost_list_test,
+    _ghost_reach,
     _max_cell_h,
     any_point_within,
     contact_search_radius,
@@ -379,6 +381,41 @@ def test_ghost_search_covers_every_cell_in_a_particle_support(skin):
         assert sim.comm.allreduce(gs.n_appends) > 0  # and followed conversions in between
 
 
+def test_ghost_list_test_equals_its_numpy_composition():
+    """GhostSearch.update's compiled reuse test gives the reach κ(max h_p + max h_cell)/2,
+    whether all listed cells are active and 2 d_max + d_ext + reach ≤ R exactly as the
+    NumPy composition it replaces, on both sides of the bound and with a deactivated cell."""
+    rng = np.random.default_rng(8)
+    n_cells, n_p, n_n = 40, 25, 30
+    area0 = rng.uniform(1e-8, 4e-8, n_cells)
+    rho0 = np.full(n_cells, 7850.0)
+    rho = rho0 * rng.uniform(0.9, 1.3, n_cells)
+    active = rng.uniform(size=n_cells) > 0.2
+    hp = rng.uniform(1e-4, 3e-4, n_p)
+    xp0, xn0 = rng.uniform(0, 1e-2, (n_p, 2)), rng.uniform(0, 1e-2, (n_n, 2))
+    cells = np.flatnonzero(active)[::2]
+    for nu in (2.0, 3.0):
+        h_cell = _max_cell_h(area0, rho0, rho, active, 1.5, nu) * (1.0 + 1e-12)
+        reach_ref = 2.0 * 0.5 * (float(hp.max()) + h_cell)
+        assert _ghost_reach(area0, rho0, rho, active, 1.5, nu, hp, 2.0) == reach_ref
+        for step in (1e-6, 1e-5, 1e-4):
+            xp = xp0 + rng.normal(scale=step, size=xp0.shape)
+            xn = xn0 + rng.normal(scale=step, size=xn0.shape)
+            d = max(np.sqrt((((xp - xp0) ** 2).sum(axis=1)).max()),
+                    np.sqrt((((xn - xn0) ** 2).sum(axis=1)).max()))
+            seen = set()
+            for radius in (reach_ref + 2.0 * d + 2e-7, np.nextafter(reach_ref + 2.0 * d, 0.0)):
+                for listed in (cells, np.append(cells, np.flatnonzero(~active)[:1])):
+                    reach, all_active, fits = _ghost_list_test(
+                        listed, active, area0, rho0, rho, 1.5, nu, hp, 2.0, xp, xp0, xn, xn0,
+                        1e-7, radius)
+                    assert reach == reach_ref
+                    assert all_active == bool(active[listed].all())
+                    assert fits == (2.0 * d + 1e-7 + reach_ref <= radius)
+                    seen.add(bool(fits))
+            assert seen == {True, False}
+
+
 def test_ghost_fields_match_the_numpy_reference():
     """The compiled ghost data (the active candidates, node means, bulk sound speed, stress)
     equal their NumPy references on a deformed coupled Taylor mesh, fe_ghosts' h and ids
@@ -391,9 +428,13 @@ def test_ghost_fields_match_the_numpy_reference():
     fe, hf = sim.fe, sim.settings.h_factor
     st, par = fe.state, fe.par
     cand = np.arange(fe.n_cells)[::3]
-    c, xg, vg, mg, rg, cg, sg, pg, qg = _ghost_fields(
+    c, xg, vg, sg, f = _ghost_fields(
         fe.x, fe.v, fe.cells, cand, fe.active, fe.cell_mass, st.rho, st.p, st.q, st.sdev,
-        par.rho0, par.c0, par.s, par.gamma0)
+        par.rho0, par.c0, par.s, par.gamma0, fe.area0, hf)
+    mg, rg, cg, pg, qg = f[:5]
+    assert all(row.flags.c_contiguous for row in f)  # GhostSet fields are the rows
+    assert np.array_equal(f[5], hf * np.sqrt(fe.area0[c]))
+    assert np.array_equal(f[6], par.rho0[c] / st.rho[c])
     assert np.array_equal(c, cand[fe.active[cand]])
     assert c.size > 0  # and on some rank some candidates were left out:
     assert sim.comm.allreduce(int((~fe.active[cand]).any())) > 0
