@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dolfinx
 import dolfinx.fem
+import dolfinx.fem.assemble
 import dolfinx.io
 import dolfinx.io.gmshio
 import dolfinx.la
@@ -135,6 +136,36 @@ def form(expr):
 def assemble_vector_into(b: npt.NDArray[np.float64], L) -> None:
     """Add the local contributions of the compiled form L into the array b (owned + ghosts)."""
     dolfinx.fem.assemble_vector(b, L)
+
+
+def packed_cell_coefficients(L, fn, cell_dofs) -> tuple | None:
+    """Pre-packed coefficients for assembling L many times with the one cell-wise (DG0,
+    block size bs) coefficient ``fn``: (constants, coefficients dict, its (n_cells, bs) array)
+    so that the caller writes cell c's values into row c and skips DOLFINx's packing (a
+    tenth of an assembly). ``cell_dofs`` is each local cell's block dof in ``fn``. The layout
+    is checked here with distinct values, so a DOLFINx that packs differently gets None:
+    then assemble as usual."""
+    coeffs = dolfinx.fem.assemble.pack_coefficients(L)
+    if len(coeffs) != 1:
+        return None
+    (key, arr), = coeffs.items()
+    n = fn.x.array.size
+    if arr.ndim != 2 or arr.shape[0] != len(cell_dofs) or n % arr.shape[1]:
+        return None
+    saved = fn.x.array.copy()
+    fn.x.array[:] = np.arange(1.0, n + 1.0)  # distinct values: the probe shows the layout
+    probe = dolfinx.fem.assemble.pack_coefficients(L)[key]
+    fn.x.array[:] = saved
+    if not np.array_equal(probe, np.arange(1.0, n + 1.0).reshape(-1, arr.shape[1])[cell_dofs]):
+        return None
+    arr = np.ascontiguousarray(arr)
+    return dolfinx.fem.assemble.pack_constants(L), {key: arr}, arr
+
+
+def assemble_vector_packed(b: npt.NDArray[np.float64], L, constants, coeffs) -> None:
+    """:func:`assemble_vector_into` with constants and coefficients packed by the caller
+    (see :func:`packed_cell_coefficients`)."""
+    dolfinx.fem.assemble_vector(b, L, constants, coeffs)
 
 
 def meshtags(msh, dim: int, indices, values):

@@ -371,6 +371,9 @@ class FESolid:
             integrand = (sig[0] * w[0].dx(0) + sig[1] * w[1].dx(1)
                          + sig[3] * (w[0].dx(1) + w[1].dx(0)))
             self._L = _dolfinx.form(integrand * dxq)
+        self._fint_array = self._fint.x.array
+        self._cell_rows = np.arange(self.n_cells, dtype=np.int64)
+        self._packed = _dolfinx.packed_cell_coefficients(self._L, self._sig, self.sdof)
 
     # -- geometry ----------------------------------------------------------------------
     def _signed_area2(self, x: Array) -> Array:
@@ -566,10 +569,18 @@ class FESolid:
         The mesh geometry must be current (:meth:`set_geometry`).
         """
         st = self.state
-        _stress_columns_kernel(st.sdev, st.p, st.q, self.active, self.sdof, self._sig_view)
-        arr = self._fint.x.array
+        arr = self._fint_array
         arr[:] = 0.0
-        _dolfinx.assemble_vector_into(arr, self._L)
+        if self._packed is not None:  # the stress goes straight into the packed rows
+            constants, coeffs, rows = self._packed
+            _stress_columns_kernel(st.sdev, st.p, st.q, self.active, self._cell_rows, rows)
+            _dolfinx.assemble_vector_packed(arr, self._L, constants, coeffs)
+        else:
+            _stress_columns_kernel(st.sdev, st.p, st.q, self.active, self.sdof, self._sig_view)
+            _dolfinx.assemble_vector_into(arr, self._L)
+        if self.comm.size == 1:  # no ghost nodes to exchange
+            return arr.reshape(-1, 2) - external if external is not None else (
+                arr.reshape(-1, 2).copy())
         if external is not None:
             arr -= external.ravel()
         _dolfinx.scatter_reverse_add(self._fint.x)  # ghost contributions -> owners

@@ -324,6 +324,34 @@ def test_update_cells_equals_the_separate_stages(fe):
     assert fe.update_cells(x_old, dt, Cq, Cl)[0] == 2 and unchanged()
 
 
+def test_internal_force_with_prepacked_stress_equals_dolfinx_packing(fe):
+    """The internal force assembled from stress written straight into pre-packed coefficient
+    rows (the layout checked at setup) is bit for bit the one from DOLFINx's own packing of
+    the stress function, with a random stress, deactivated cells and external forces; and the
+    setup's layout check rejects a wrong cell-to-dof map."""
+    from fesph_fenicsx import _dolfinx
+
+    assert fe._packed is not None  # this DOLFINx packs the DG0 stress as expected
+    set_random_stress(fe, 11)
+    fe.state.p[:] = global_random_nodes(fe, 2, ())[fe.cells[:, 0]] * 1e8
+    fe.active[1::5] = False
+    fe.x = fe.x * (1.0 + 0.01 * global_random_nodes(fe, 4))
+    fe.set_geometry()
+    ext = global_random_nodes(fe, 6) * 1e3
+    for external in (None, ext):
+        fast = fe.internal_force(external)
+        packed, fe._packed = fe._packed, None
+        try:
+            ref = fe.internal_force(external)
+        finally:
+            fe._packed = packed
+        assert np.array_equal(fast, ref)
+        assert gmax(fe.comm, ref) > 0.0
+    if fe.n_cells > 1:
+        wrong = np.roll(fe.sdof, 1)
+        assert _dolfinx.packed_cell_coefficients(fe._L, fe._sig, wrong) is None
+
+
 def test_node_mean_kernel_matches_numpy(fe):
     """FESolid.node_mean (compiled for (n, 2) float fields) gives bit for bit the NumPy
     expression, for all cells, an index list and a boolean mask, and other fields go the
