@@ -192,6 +192,15 @@ def _min_stable_step_kernel(rho, p, rho0, c0, s, gamma0, G, h, h_factor, v
 
 
 @numba.njit(cache=True)
+def all_finite(a) -> bool:  # pragma: no cover
+    """``np.isfinite(a).all()`` of a C-contiguous float array, without the temporary."""
+    for val in a.ravel():
+        if not np.isfinite(val):
+            return False
+    return True
+
+
+@numba.njit(cache=True)
 def first_bad_point(x, v, rho, h, e):  # pragma: no cover
     """Index of the first point with a non-finite position, velocity, density, h or e, or
     a density or h that is not positive; −1 if none."""

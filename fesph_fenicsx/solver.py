@@ -154,40 +154,61 @@ class Settings:
 
 
 class StageTimers:
-    """Wall time and call count per stage (rank-local)."""
+    """Wall time and call count per stage (rank-local).
+
+    ``with timers("name"):`` times a block. Each stage is one reused object that adds to
+    its own two numbers (a stage must not be nested in itself); :attr:`seconds` and
+    :attr:`calls` are dicts made from them on request."""
 
     def __init__(self) -> None:
-        self.seconds: dict[str, float] = defaultdict(float)
-        self.calls: dict[str, int] = defaultdict(int)
+        self._stages: dict[str, _Stage] = {}
 
-    def __call__(self, name: str):
-        return _Stage(self, name)
+    def __call__(self, name: str) -> _Stage:
+        stage = self._stages.get(name)
+        if stage is None:
+            stage = self._stages[name] = _Stage()
+        return stage
+
+    def add(self, name: str, seconds: float, calls: int = 1) -> None:
+        """Book time measured elsewhere (e.g. inside a call) to a stage."""
+        stage = self(name)
+        stage.seconds += seconds
+        stage.calls += calls
+
+    @property
+    def seconds(self) -> dict[str, float]:
+        return {k: st.seconds for k, st in self._stages.items()}
+
+    @property
+    def calls(self) -> dict[str, int]:
+        return {k: st.calls for k, st in self._stages.items()}
 
     def table(self, wall: float | None = None) -> str:
         """Stages by time. The share is of ``wall`` (the run's wall time, s) if given, else of
         the sum over stages; stages nest (``neighbours`` and part of ``ghosts`` are inside
         ``sph_rates``), so the shares of a sum count those twice."""
-        total = (wall if wall else sum(self.seconds.values())) or 1.0
+        seconds, calls = self.seconds, self.calls
+        total = (wall if wall else sum(seconds.values())) or 1.0
         rows = [f"{'stage':<16}{'calls':>10}{'seconds':>12}"
                 f"{'of wall' if wall else 'of sum':>9}"]
-        for k in sorted(self.seconds, key=self.seconds.get, reverse=True):
-            rows.append(f"{k:<16}{self.calls[k]:>10}{self.seconds[k]:>12.4f}"
-                        f"{100 * self.seconds[k] / total:>8.1f}%")
+        for k in sorted(seconds, key=seconds.get, reverse=True):
+            rows.append(f"{k:<16}{calls[k]:>10}{seconds[k]:>12.4f}"
+                        f"{100 * seconds[k] / total:>8.1f}%")
         return "\n".join(rows)
 
 
 class _Stage:
-    __slots__ = ("name", "t", "t0")
+    __slots__ = ("calls", "seconds", "t0")
 
-    def __init__(self, timers: StageTimers, name: str):
-        self.t, self.name = timers, name
+    def __init__(self) -> None:
+        self.seconds, self.calls, self.t0 = 0.0, 0, 0.0
 
     def __enter__(self):
         self.t0 = time.perf_counter()
 
     def __exit__(self, *exc):
-        self.t.seconds[self.name] += time.perf_counter() - self.t0
-        self.t.calls[self.name] += 1
+        self.seconds += time.perf_counter() - self.t0
+        self.calls += 1
         return False
 
 
@@ -371,7 +392,7 @@ class Simulation:
         fe, s = self.fe, self.settings
         with self.timers("time_step"):
             dt_fe = dt_p = math.inf
-            if fe.active.any():
+            if self._fe_on:  # (inf on a rank without active cells)
                 trD = getattr(self, "_trD", None)
                 dt_fe = fe.stable_time_step(np.zeros(fe.n_cells) if trD is None else trD,
                                             s.Cq, s.Cl)
@@ -382,7 +403,7 @@ class Simulation:
                     dt_p = constitutive.min_stable_step(P.rho, P.p, self._particle_par(),
                                                         P.h, P.v, s.h_factor)
             dt_local = min(dt_fe, dt_p)
-            bad = (self._pending_error is not None or not np.isfinite(self.f).all()
+            bad = (self._pending_error is not None or not constitutive.all_finite(self.f)
                    or math.isnan(dt_local) or dt_local <= 0.0)
             out = np.array([dt_fe if math.isfinite(dt_fe) else 1e300,
                             dt_p if math.isfinite(dt_p) else 1e300, -float(bad)])
@@ -391,9 +412,10 @@ class Simulation:
         if out[2] < 0:
             self._raise_collective()
         # The two stable steps (s, with the Courant number; inf without cells/particles).
-        self.dt_limits = {k: s.cfl * out[i] if out[i] < 1e300 else math.inf
-                          for i, k in enumerate(("fe", "particles"))}
-        dt = s.cfl * min(out[0], out[1])
+        lim_fe, lim_p = float(out[0]), float(out[1])
+        self.dt_limits = {"fe": s.cfl * lim_fe if lim_fe < 1e300 else math.inf,
+                          "particles": s.cfl * lim_p if lim_p < 1e300 else math.inf}
+        dt = s.cfl * min(lim_fe, lim_p)
         if self.n == 0:
             self._dt0 = dt
         elif dt < s.dt_min_fraction * self._dt0:
@@ -447,8 +469,7 @@ class Simulation:
             except FloatingPointError as err:  # replicated particles: on every rank alike
                 raise InstabilityError(f"run stopped at t = {self.t:.6e} s, step {self.n}: "
                                        f"{err}") from err
-        self.timers.seconds["neighbours"] += rates.timings["neighbours"]
-        self.timers.calls["neighbours"] += 1
+        self.timers.add("neighbours", rates.timings["neighbours"])
         return rates
 
     def _raise_collective(self) -> None:

@@ -315,3 +315,19 @@ def test_energy_plastic_cycle_dissipates(material):
     st, _ = run_cycle(m, 0, 3.0 * eps_y, 600)
     assert st.eps_p[0] > 0.0
     assert st.e[0] > 0.0
+
+
+def test_all_finite_equals_numpy():
+    """constitutive.all_finite (the run's health check of the nodal forces) is
+    np.isfinite(a).all() for NaN and ±inf anywhere in 1-D and 2-D arrays, and for none."""
+    from fesph_fenicsx.constitutive import all_finite
+
+    rng = np.random.default_rng(3)
+    for shape in ((0,), (7,), (0, 2), (40, 2)):
+        a = rng.normal(size=shape)
+        assert all_finite(a) is True
+        for bad in (np.nan, np.inf, -np.inf):
+            for k in range(a.size):
+                b = a.copy()
+                b.flat[k] = bad
+                assert all_finite(b) == bool(np.isfinite(b).all()) is False
