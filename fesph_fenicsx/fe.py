@@ -103,36 +103,44 @@ def _lengths_kernel(x, cells, orientation):
 
 
 @numba.njit(cache=True, error_model="numpy")
+def _cell_gradient(xa, ya, xb, yb, xc, yc, v, i0, i1, i2, axisymmetric, D, W, k):
+    """D and W of cell k (nodes i0, i1, i2 at (xa, ya), (xb, yb), (xc, yc)) into D[k], W[k]:
+    L = Σ_a v_a ⊗ ∇φ_a, ∇φ_a = (y_b − y_c, x_c − x_b)/(2A), in scalars (all nine entries
+    written)."""
+    area2 = (xb - xa) * (yc - ya) - (xc - xa) * (yb - ya)
+    g00 = (yb - yc) / area2
+    g01 = (xc - xb) / area2
+    g10 = (yc - ya) / area2
+    g11 = (xa - xc) / area2
+    g20 = (ya - yb) / area2
+    g21 = (xb - xa) / area2
+    L00 = v[i0, 0] * g00 + v[i1, 0] * g10 + v[i2, 0] * g20
+    L01 = v[i0, 0] * g01 + v[i1, 0] * g11 + v[i2, 0] * g21
+    L10 = v[i0, 1] * g00 + v[i1, 1] * g10 + v[i2, 1] * g20
+    L11 = v[i0, 1] * g01 + v[i1, 1] * g11 + v[i2, 1] * g21
+    D[k, 0, 0] = 0.5 * (L00 + L00)
+    D[k, 0, 1] = 0.5 * (L01 + L10)
+    D[k, 1, 0] = 0.5 * (L10 + L01)
+    D[k, 1, 1] = 0.5 * (L11 + L11)
+    W[k, 0, 0] = 0.5 * (L00 - L00)
+    W[k, 0, 1] = 0.5 * (L01 - L10)
+    W[k, 1, 0] = 0.5 * (L10 - L01)
+    W[k, 1, 1] = 0.5 * (L11 - L11)
+    for j in range(2):
+        D[k, j, 2] = D[k, 2, j] = W[k, j, 2] = W[k, 2, j] = 0.0
+    W[k, 2, 2] = 0.0
+    D[k, 2, 2] = 0.0
+    if axisymmetric:
+        D[k, 2, 2] = ((v[i0, 0] + v[i1, 0] + v[i2, 0]) / 3.0) / ((xa + xb + xc) / 3.0)
+
+
+@numba.njit(cache=True, error_model="numpy")
 def _velocity_gradient_into(x, v, cells, axisymmetric, D, W):
     """D and W of every cell into (n, 3, 3) buffers (all nine entries written)."""
-    n = cells.shape[0]
-    g = np.empty((3, 2))
-    L = np.empty((2, 2))
-    for k in range(n):
-        for i in range(3):
-            for j in range(3):
-                D[k, i, j] = 0.0
-                W[k, i, j] = 0.0
-        area2 = _area2(x, cells, k)
-        for a in range(3):
-            b = cells[k, (a + 1) % 3]
-            c = cells[k, (a + 2) % 3]
-            g[a, 0] = (x[b, 1] - x[c, 1]) / area2
-            g[a, 1] = (x[c, 0] - x[b, 0]) / area2
-        for i in range(2):
-            for j in range(2):
-                L[i, j] = (v[cells[k, 0], i] * g[0, j] + v[cells[k, 1], i] * g[1, j]
-                           + v[cells[k, 2], i] * g[2, j])
-        for i in range(2):
-            for j in range(2):
-                D[k, i, j] = 0.5 * (L[i, j] + L[j, i])
-                W[k, i, j] = 0.5 * (L[i, j] - L[j, i])
-        if axisymmetric:
-            i0, i1, i2 = cells[k, 0], cells[k, 1], cells[k, 2]
-            D[k, 2, 2] = ((v[i0, 0] + v[i1, 0] + v[i2, 0]) / 3.0
-                          / ((x[i0, 0] + x[i1, 0] + x[i2, 0]) / 3.0))
-
-
+    for k in range(cells.shape[0]):
+        i0, i1, i2 = cells[k, 0], cells[k, 1], cells[k, 2]
+        _cell_gradient(x[i0, 0], x[i0, 1], x[i1, 0], x[i1, 1], x[i2, 0], x[i2, 1], v,
+                       i0, i1, i2, axisymmetric, D, W, k)
 
 
 @numba.njit(cache=True, error_model="numpy")
@@ -168,9 +176,12 @@ def _stable_time_step_kernel(x, cells, orientation, active, rho, p, rho0, c0, s,
 @numba.njit(cache=True, error_model="numpy")
 def _kinematics_into(x_old, x_new, v, cells, orientation, axisymmetric, D, W, trD, area):
     """D, W at the mid-step geometry, tr D, and the areas at x_new, into buffers."""
-    x_mid = 0.5 * (x_old + x_new)
-    _velocity_gradient_into(x_mid, v, cells, axisymmetric, D, W)
     for k in range(cells.shape[0]):
+        i0, i1, i2 = cells[k, 0], cells[k, 1], cells[k, 2]
+        _cell_gradient(0.5 * (x_old[i0, 0] + x_new[i0, 0]), 0.5 * (x_old[i0, 1] + x_new[i0, 1]),
+                       0.5 * (x_old[i1, 0] + x_new[i1, 0]), 0.5 * (x_old[i1, 1] + x_new[i1, 1]),
+                       0.5 * (x_old[i2, 0] + x_new[i2, 0]), 0.5 * (x_old[i2, 1] + x_new[i2, 1]),
+                       v, i0, i1, i2, axisymmetric, D, W, k)
         trD[k] = D[k, 0, 0] + D[k, 1, 1] + D[k, 2, 2]
         area[k] = 0.5 * orientation[k] * _area2(x_new, cells, k)
 
