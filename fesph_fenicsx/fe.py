@@ -343,7 +343,10 @@ class FESolid:
         self.par = PointParameters.gather(materials, self.material_index)
 
         # Geometry and mass (Lagrangian: cell mass fixed at t = 0).
-        self.x = msh.geometry.x[self.geo_of_node, :2].copy()
+        # The mesh's coordinate array (a view: DOLFINx builds a new Python wrapper of the
+        # geometry at every msh.geometry, which cost more than writing the positions).
+        self._geometry_x = msh.geometry.x
+        self.x = self._geometry_x[self.geo_of_node, :2].copy()
         area2 = self._signed_area2(self.x)
         self.orientation = np.sign(area2)
         self.area0 = 0.5 * np.abs(area2)
@@ -509,7 +512,7 @@ class FESolid:
 
     def set_geometry(self) -> None:
         """Write the node positions into the DOLFINx mesh geometry (in place)."""
-        _set_geometry_kernel(self.msh.geometry.x, self.geo_of_node, _f64(self.x))
+        _set_geometry_kernel(self._geometry_x, self.geo_of_node, _f64(self.x))
 
     # -- mass, constraints, forces -------------------------------------------------------
     def nodal_sum(self, per_cell_node: Array) -> Array:
