@@ -350,11 +350,13 @@ def _first_past_limit(rho, rho0, s) -> int:
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _update_kernel(rho, e, p, sdev, eps_p, q_state, rho_new, D, W, dt, q, failed,
+def _update_kernel(rho, e, p, sdev, eps_p, q_state, rho_new, D, W, dt, q, failed, only,
                    rho0, c0, s, gamma0, G, Y0) -> int:
     """The loop of :func:`update` over the points, in place; see there for the equations.
 
-    ``failed`` is a boolean array of length n, or of length 0 for "no point failed".
+    ``failed`` is a boolean array of length n, or of length 0 for "no point failed";
+    ``only`` likewise for "update only these points" (the others keep their state), or of
+    length 0 for all.
 
     Returns:
         −1, or the index of the first point past the EOS limit (then nothing is written).
@@ -364,10 +366,13 @@ def _update_kernel(rho, e, p, sdev, eps_p, q_state, rho_new, D, W, dt, q, failed
     if bad >= 0:
         return bad
     has_failed = failed.shape[0] > 0
+    some = only.shape[0] > 0
     Dd = np.empty((3, 3))
     Ws = np.empty((3, 3))
     snew = np.empty((3, 3))
     for i in range(n):
+        if some and not only[i]:
+            continue
         # Trial deviator with the Jaumann rate: s* = s + Δt(2G D' + W·s + (W·s)ᵀ).
         tr3 = (D[i, 0, 0] + D[i, 1, 1] + D[i, 2, 2]) / 3.0
         for a in range(3):
@@ -461,7 +466,7 @@ def update(state: PointState, rho_new: Array, D: Array, W: Array, dt: float,
     q = np.zeros(n) if q_new is None else _f64(q_new)
     fl = _NO_FAILED if failed is None else np.ascontiguousarray(failed, dtype=np.bool_)
     bad = _update_kernel(state.rho, state.e, state.p, state.sdev, state.eps_p, state.q,
-                         rho_new, _f64(D), _f64(W), float(dt), q, fl,
+                         rho_new, _f64(D), _f64(W), float(dt), q, fl, _NO_FAILED,
                          par.rho0, par.c0, par.s, par.gamma0,
                          par.G, par.Y0)
     if bad >= 0:

@@ -174,16 +174,22 @@ def _stable_time_step_kernel(x, cells, orientation, active, rho, p, rho0, c0, s,
 
 
 @numba.njit(cache=True, error_model="numpy")
+def _kinematics_cell(x_old, x_new, v, cells, orientation, axisymmetric, D, W, trD, area, k):
+    """Cell k of :func:`_kinematics_into`."""
+    i0, i1, i2 = cells[k, 0], cells[k, 1], cells[k, 2]
+    _cell_gradient(0.5 * (x_old[i0, 0] + x_new[i0, 0]), 0.5 * (x_old[i0, 1] + x_new[i0, 1]),
+                   0.5 * (x_old[i1, 0] + x_new[i1, 0]), 0.5 * (x_old[i1, 1] + x_new[i1, 1]),
+                   0.5 * (x_old[i2, 0] + x_new[i2, 0]), 0.5 * (x_old[i2, 1] + x_new[i2, 1]),
+                   v, i0, i1, i2, axisymmetric, D, W, k)
+    trD[k] = D[k, 0, 0] + D[k, 1, 1] + D[k, 2, 2]
+    area[k] = 0.5 * orientation[k] * _area2(x_new, cells, k)
+
+
+@numba.njit(cache=True, error_model="numpy")
 def _kinematics_into(x_old, x_new, v, cells, orientation, axisymmetric, D, W, trD, area):
     """D, W at the mid-step geometry, tr D, and the areas at x_new, into buffers."""
     for k in range(cells.shape[0]):
-        i0, i1, i2 = cells[k, 0], cells[k, 1], cells[k, 2]
-        _cell_gradient(0.5 * (x_old[i0, 0] + x_new[i0, 0]), 0.5 * (x_old[i0, 1] + x_new[i0, 1]),
-                       0.5 * (x_old[i1, 0] + x_new[i1, 0]), 0.5 * (x_old[i1, 1] + x_new[i1, 1]),
-                       0.5 * (x_old[i2, 0] + x_new[i2, 0]), 0.5 * (x_old[i2, 1] + x_new[i2, 1]),
-                       v, i0, i1, i2, axisymmetric, D, W, k)
-        trD[k] = D[k, 0, 0] + D[k, 1, 1] + D[k, 2, 2]
-        area[k] = 0.5 * orientation[k] * _area2(x_new, cells, k)
+        _kinematics_cell(x_old, x_new, v, cells, orientation, axisymmetric, D, W, trD, area, k)
 
 
 @numba.njit(cache=True, error_model="numpy")
@@ -204,14 +210,37 @@ def _density_viscosity_into(x_new, cells, orientation, axisymmetric, active, cel
     """ρⁿ⁺¹ of the active cells (the others keep ρ) and the bulk viscosity q of §2.3 with
     l = √A at x_new and c_b of the state, into buffers."""
     for k in range(cells.shape[0]):
-        vol = _cell_volume(x_new, cells, axisymmetric, k)
-        vk = vol if not vol < 1e-300 else 1e-300  # NaN passes, as with np.maximum
-        rho_new[k] = cell_mass[k] / vk if active[k] else rho[k]
-        q[k] = 0.0
-        if trD[k] < 0.0:
-            lq = math.sqrt(_abs_area(x_new, cells, orientation, k))
-            cb = bulk_sound_speed_point(rho[k], p[k], rho0[k], c0[k], s[k], gamma0[k])
-            q[k] = rho_new[k] * lq * (Cq * Cq * lq * trD[k] * trD[k] - Cl * cb * trD[k])
+        if active[k]:
+            _density_viscosity_cell(x_new, cells, orientation, axisymmetric, cell_mass, rho,
+                                    p, rho0, c0, s, gamma0, trD, Cq, Cl, rho_new, q, k)
+        else:
+            rho_new[k] = rho[k]
+            q[k] = 0.0
+            if trD[k] < 0.0:
+                _viscosity_cell(x_new, cells, orientation, rho, p, rho0, c0, s, gamma0, trD,
+                                Cq, Cl, rho_new, q, k)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _viscosity_cell(x_new, cells, orientation, rho, p, rho0, c0, s, gamma0, trD, Cq, Cl,
+                    rho_new, q, k):
+    """q[k] of §2.3 in compression (tr D < 0), l = √A at x_new, c_b of the state."""
+    lq = math.sqrt(_abs_area(x_new, cells, orientation, k))
+    cb = bulk_sound_speed_point(rho[k], p[k], rho0[k], c0[k], s[k], gamma0[k])
+    q[k] = rho_new[k] * lq * (Cq * Cq * lq * trD[k] * trD[k] - Cl * cb * trD[k])
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _density_viscosity_cell(x_new, cells, orientation, axisymmetric, cell_mass, rho, p, rho0,
+                            c0, s, gamma0, trD, Cq, Cl, rho_new, q, k):
+    """ρⁿ⁺¹ = m/V(x_new) and q of the active cell k."""
+    vol = _cell_volume(x_new, cells, axisymmetric, k)
+    vk = vol if not vol < 1e-300 else 1e-300  # NaN passes, as with np.maximum
+    rho_new[k] = cell_mass[k] / vk
+    q[k] = 0.0
+    if trD[k] < 0.0:
+        _viscosity_cell(x_new, cells, orientation, rho, p, rho0, c0, s, gamma0, trD, Cq, Cl,
+                        rho_new, q, k)
 
 
 @numba.njit(cache=True, error_model="numpy")
@@ -230,18 +259,28 @@ def _density_viscosity_kernel(x_new, cells, orientation, axisymmetric, active, c
 def _cell_update_kernel(x_old, x_new, v, cells, orientation, axisymmetric, active, cell_mass,
                         area0, rho, e, p, sdev, eps_p, q_state, rho0, c0, s, gamma0, G, Y0, dt,
                         Cq, Cl, no_failed, D, W, trD, area, rho_new, q) -> int:
-    """The FE cells' step in one pass: :func:`_kinematics_into`, the inverted-cell test,
-    :func:`_density_viscosity_into` and the constitutive update (``_update_kernel``).
-    Returns 0; 1 if an active cell has inverted (area ratio ≤ 0), 2 if a density is past
-    the EOS limit: then the state is unchanged."""
-    _kinematics_into(x_old, x_new, v, cells, orientation, axisymmetric, D, W, trD, area)
+    """The FE cells' step in one pass over the active cells: :func:`_kinematics_into`, the
+    inverted-cell test, :func:`_density_viscosity_into` and the constitutive update
+    (``_update_kernel``). Cells outside the FE system keep the state they left with (the
+    separate stages update them too, which touches nothing but that dead state; tr D is 0
+    there). Returns 0; 1 if an active cell has inverted (area ratio ≤ 0), 2 if a density is
+    past the EOS limit: then the state is unchanged."""
     for k in range(cells.shape[0]):
-        if active[k] and area[k] / area0[k] <= 0.0:
+        if not active[k]:
+            trD[k] = 0.0
+            continue
+        _kinematics_cell(x_old, x_new, v, cells, orientation, axisymmetric, D, W, trD, area, k)
+        if area[k] / area0[k] <= 0.0:
             return 1
-    _density_viscosity_into(x_new, cells, orientation, axisymmetric, active, cell_mass, rho,
-                            p, rho0, c0, s, gamma0, trD, Cq, Cl, rho_new, q)
-    if _update_kernel(rho, e, p, sdev, eps_p, q_state, rho_new, D, W, dt, q, no_failed, rho0,
-                      c0, s, gamma0, G, Y0) >= 0:
+    for k in range(cells.shape[0]):
+        if not active[k]:
+            rho_new[k] = rho[k]
+            q[k] = 0.0
+            continue
+        _density_viscosity_cell(x_new, cells, orientation, axisymmetric, cell_mass, rho, p,
+                                rho0, c0, s, gamma0, trD, Cq, Cl, rho_new, q, k)
+    if _update_kernel(rho, e, p, sdev, eps_p, q_state, rho_new, D, W, dt, q, no_failed, active,
+                      rho0, c0, s, gamma0, G, Y0) >= 0:
         return 2
     return 0
 
@@ -469,6 +508,9 @@ class FESolid:
         :meth:`kinematics` (x_new = :attr:`x`), the inverted-cell test,
         :meth:`density_and_viscosity` and ``constitutive.update`` do one after the other,
         without their arrays crossing into Python.
+
+        Cells outside the FE system keep the state they left with (the separate stages
+        update them too, to no effect on anything else).
 
         Returns (status, tr D): status 0 if the state was advanced; 1 if an active cell has
         inverted, 2 if a density is past the EOS limit, and then the state is unchanged (the

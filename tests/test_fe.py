@@ -275,9 +275,10 @@ def test_fused_kinematics_and_density_match_their_parts(fe):
 
 def test_update_cells_equals_the_separate_stages(fe):
     """FESolid.update_cells (kinematics, inverted-cell test, density, viscosity and the
-    constitutive update in one compiled call) advances the state bit for bit as the separate
-    stages do, on a moved and compressed mesh with some cells deactivated; with an inverted
-    active cell or a density past the EOS limit it reports it and leaves the state alone."""
+    constitutive update in one compiled call) advances the active cells' state bit for bit as
+    the separate stages do, on a moved and compressed mesh with some cells deactivated (they
+    keep their state); with an inverted active cell or a density past the EOS limit it
+    reports it and leaves the state alone."""
     import copy
 
     from fesph_fenicsx import constitutive
@@ -301,9 +302,11 @@ def test_update_cells_equals_the_separate_stages(fe):
 
     fe.state = copy.deepcopy(start)
     status, trD = fe.update_cells(x_old, dt, Cq, Cl)
-    assert status == 0 and np.array_equal(trD, trD_ref)
-    for f in ref.FIELDS:
-        assert np.array_equal(getattr(fe.state, f), getattr(ref, f)), f
+    act = fe.active
+    assert status == 0 and np.array_equal(trD[act], trD_ref[act]) and not trD[~act].any()
+    for f in ref.FIELDS:  # the active cells as the stages leave them, the others as they were
+        assert np.array_equal(getattr(fe.state, f)[act], getattr(ref, f)[act]), f
+        assert np.array_equal(getattr(fe.state, f)[~act], getattr(start, f)[~act]), f
 
     def unchanged():
         return all(np.array_equal(getattr(fe.state, f), getattr(start, f)) for f in ref.FIELDS)
