@@ -425,6 +425,123 @@ def _particle_slide_pass(ps, ks, px, pv, pm, s2, shifted, reach, R, xi_tol, fx, 
 
 
 @numba.njit(cache=True)
+def _particle_slide_step(rows, seg, fx, fv, fm, px, pv, pm, reach, R, xi_tol, cells, active,
+                         fixed, wall_p, wall_n, move_positions, local, pos, same, xa0, xb0,
+                         r_build, skin, pa, pb):  # pragma: no cover
+    """One rank's whole particle slide-line step (``Simulation._slide_lines`` after the
+    surface is known) in one call: the surface nodes gathered from the FE arrays (rows
+    ``rows`` of ``fx``, ``fv``, ``fm``, as :meth:`NodeExchange.gather` on one rank), the
+    segments pushed out by R (:func:`shifted_segments`), the zero-length check, the search
+    radius (:func:`contact_search_radius` with the depth limit 2R), the candidate pairs from
+    the Verlet list whose state is (same, xa0, xb0, r_build, skin, pa, pb)
+    (:func:`_verlet_candidates` over the particles and the pushed-out midpoints) and
+    :func:`_particle_slide_pass`. Each step as the separate calls do it, so the same bits.
+
+    Returns (bad, status, sl, sg, energy, rebuilt, pa, pb, xa0, xb0, r_build): ``bad`` the
+    first segment of zero (or NaN) length, −1 if none (then nothing else was done: status
+    −3, the list untouched); status, slave particles and segments as the pass returns them;
+    ``energy`` the sum of the pairs' energies as NumPy's ``sum`` gives it
+    (:func:`_numpy_sum`); and the list's state after the call (``rebuilt``: new pairs and
+    reference positions).
+    """
+    nn = rows.shape[0]
+    xn = np.empty((nn, 2))
+    vn = np.empty((nn, 2))
+    mn = np.empty(nn)
+    for i in range(nn):
+        r = rows[i]
+        xn[i, 0], xn[i, 1] = fx[r, 0], fx[r, 1]
+        vn[i, 0], vn[i, 1] = fv[r, 0], fv[r, 1]
+        mn[i] = fm[r]
+    length, nrm, shifted, mid = shifted_segments(xn, seg, R)
+    ns = seg.shape[0]
+    no = np.zeros(0, dtype=np.int64)
+    lmax = -np.inf
+    for k in range(ns):
+        if not length[k] > 0.0:
+            return k, -3, no, no, 0.0, False, pa, pb, xa0, xb0, r_build
+        lmax = max(lmax, length[k])
+    radius = np.hypot((0.5 + xi_tol) * lmax, 2.0 * R) * (1.0 + 1e-12)
+    rebuilt, pa, pb, xa0, xb0, r_build = _verlet_candidates(px, mid, radius, same, xa0, xb0,
+                                                            r_build, skin, pa, pb)
+    s2 = np.empty((ns, 2), dtype=np.int64)
+    for k in range(ns):
+        s2[k, 0], s2[k, 1] = k, ns + k
+    status, sl, sg, energy = _particle_slide_pass(
+        pa, pb, px, pv, pm, s2, shifted, reach, R, xi_tol, fx, fv, cells, active, fixed,
+        wall_p, wall_n, xn, vn, mn, seg, nrm, move_positions, local, pos)
+    return (-1, status, sl, sg, _numpy_sum(energy), rebuilt, pa, pb, xa0, xb0, r_build)
+
+
+@numba.njit(cache=True)
+def _verlet_candidates(xa, xb, radius, same, xa0, xb0, r_build, skin, pa, pb
+                       ):  # pragma: no cover
+    """:meth:`VerletPairs.pairs` in compiled form, on the list's state passed in
+    (:meth:`VerletPairs.state`: ``same`` whether the caller's key is the list's, the
+    reference positions, the build radius, the pairs): the pairs are kept while both set
+    sizes are the same and radius + the largest displacements of the two sets since the build
+    ≤ ``r_build``; otherwise rebuilt within (1 + skin) radius. Returns (rebuilt, pa, pb,
+    xa0, xb0, r_build), the state after the call (:meth:`VerletPairs.adopt` takes a
+    rebuilt one)."""
+    if same and xa.shape[0] == xa0.shape[0] and xb.shape[0] == xb0.shape[0]:
+        da = _max_displacement(xa, xa0)
+        db = _max_displacement(xb, xb0)
+        if radius + da + db <= r_build:
+            return False, pa, pb, xa0, xb0, r_build
+    r_build = (1.0 + skin) * radius
+    if xa.shape[0] > 0 and xb.shape[0] > 0 and radius > 0.0:
+        pa, pb = pairs_within(xa, xb, r_build)
+    else:
+        pa, pb = np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    return True, pa, pb, xa.copy(), xb.copy(), r_build
+
+
+@numba.njit(cache=True)
+def _numpy_sum(a):  # pragma: no cover
+    """``a.sum()`` of a contiguous 1-D float64 array, bit for bit as NumPy adds: from its
+    identity 0.0, chunk by chunk of its buffer size (8192), each with
+    :func:`_pairwise_sum`."""
+    res = 0.0
+    for lo in range(0, a.shape[0], 8192):
+        res += _pairwise_sum(a, lo, min(8192, a.shape[0] - lo))
+    return res
+
+
+@numba.njit(cache=True)
+def _pairwise_sum(a, lo, n):  # pragma: no cover
+    """Σ a[lo:lo + n] with NumPy's pairwise summation: runs of < 8 in order, blocks of
+    ≤ 128 in 8 interleaved partial sums, longer runs split in halves (multiples of 8)."""
+    if n < 8:
+        res = 0.0
+        for i in range(lo, lo + n):
+            res += a[i]
+        return res
+    if n <= 128:
+        r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
+        r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
+        i = 8
+        while i < n - n % 8:
+            j = lo + i
+            r0 += a[j]
+            r1 += a[j + 1]
+            r2 += a[j + 2]
+            r3 += a[j + 3]
+            r4 += a[j + 4]
+            r5 += a[j + 5]
+            r6 += a[j + 6]
+            r7 += a[j + 7]
+            i += 8
+        res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+        while i < n:
+            res += a[lo + i]
+            i += 1
+        return res
+    n2 = n // 2
+    n2 -= n2 % 8
+    return _pairwise_sum(a, lo, n2) + _pairwise_sum(a, lo + n2, n - n2)
+
+
+@numba.njit(cache=True)
 def write_back_nodes(fx, fv, xn, vn, local, pos, fixed):  # pragma: no cover
     """Gathered node positions and velocities back into the FE arrays (rows ``local`` from
     rows ``pos``, as :meth:`NodeExchange.scatter`), then the held components of ``fv``
@@ -758,6 +875,20 @@ class VerletPairs:
         self.n_builds += 1
         return self.a, self.b
 
+    def state(self, key) -> tuple:
+        """The list's state for a compiled :meth:`pairs` (:func:`_verlet_candidates`):
+        (whether ``key`` is the list's, reference positions of sets a and b, build radius,
+        skin, pairs a, pairs b)."""
+        return key == self._key, self._xa0, self._xb0, self._radius, self.skin, self.a, self.b
+
+    def adopt(self, key, a: IntArray, b: IntArray, xa0: Array, xb0: Array,
+              radius: float) -> None:
+        """Take a list that :func:`_verlet_candidates` rebuilt (pairs, reference positions,
+        build radius) for ``key``: as if :meth:`pairs` had built it."""
+        self.a, self.b, self._xa0, self._xb0, self._radius = a, b, xa0, xb0, radius
+        self._key = key
+        self.n_builds += 1
+
 
 @numba.njit(cache=True)
 def pairs_within(xa, xb, r):  # pragma: no cover
@@ -1063,12 +1194,45 @@ class BoundaryTracker:
     def segments(self, mask: BoolArray) -> IntArray:
         """Collective. Oriented boundary segments (global node ids) of the region of the
         cells in the rank-local ``mask``."""
-        sel = np.concatenate(allgather(self.comm, np.asarray(mask, dtype=bool)))
+        mask = np.asarray(mask, dtype=bool)
+        if self.comm.size == 1:  # the same segments, counted in one compiled pass
+            if mask.shape != (self._edge_id.shape[0] // 3,):
+                raise ValueError(f"BoundaryTracker: the mask has shape {mask.shape}, the mesh "
+                                 f"{self._edge_id.shape[0] // 3} cells")
+            return _edges_used_once(self._edges, self._edge_id, self._n_edges, mask)
+        sel = np.concatenate(allgather(self.comm, mask))
         entries = np.flatnonzero(np.repeat(sel, 3))
         eid = self._edge_id[entries]
         count = np.bincount(eid, minlength=self._n_edges)
         once = entries[count[eid] == 1]
         return self._edges[once[np.argsort(self._edge_id[once])]]
+
+
+@numba.njit(cache=True)
+def _edges_used_once(edges, edge_id, n_edges, sel):  # pragma: no cover
+    """:meth:`BoundaryTracker.segments` on one rank: the rows of ``edges`` (three per cell,
+    numbered ``edge_id``) of the cells in ``sel`` whose edge no other selected cell uses, in
+    the order of their edge numbers (each such number occurs once)."""
+    count = np.zeros(n_edges, dtype=np.int64)
+    for c in range(sel.shape[0]):
+        if sel[c]:
+            for j in range(3 * c, 3 * c + 3):
+                count[edge_id[j]] += 1
+    row = np.full(n_edges, -1, dtype=np.int64)
+    m = 0
+    for c in range(sel.shape[0]):
+        if sel[c]:
+            for j in range(3 * c, 3 * c + 3):
+                if count[edge_id[j]] == 1:
+                    row[edge_id[j]] = j
+                    m += 1
+    out = np.empty((m, 2), dtype=edges.dtype)
+    k = 0
+    for e in range(n_edges):
+        if row[e] >= 0:
+            out[k, 0], out[k, 1] = edges[row[e], 0], edges[row[e], 1]
+            k += 1
+    return out
 
 
 class GatheredNodes(NamedTuple):
@@ -1125,6 +1289,15 @@ class NodeExchange:
     def __init__(self, fe, gids: IntArray, mine: IntArray | None = None):
         self.comm = fe.comm
         self.gid = np.asarray(gids, dtype=np.int64)
+        self.rows = None  # one rank: the gathered nodes' local rows, mine[order]
+        if self.comm.size == 1:  # the same maps, in one compiled pass
+            ok, self.mine, self.order, self.local, self.pos, self.rows = _one_rank_exchange(
+                np.asarray(fe.global_node, dtype=np.int64), int(fe.n_owned_nodes), self.gid,
+                np.zeros(0, dtype=np.int64) if mine is None else np.asarray(mine, np.int64),
+                mine is None)
+            if not ok:
+                raise ValueError("NodeExchange: the owners of the nodes do not cover gids")
+            return
         self.mine = owned_nodes_among(fe, self.gid) if mine is None else mine
         g = np.concatenate(allgather(fe.comm, fe.global_node[self.mine])).astype(np.int64)
         self.order = np.argsort(g)
@@ -1138,17 +1311,143 @@ class NodeExchange:
         """Collective. The nodes' current position, velocity and mass (global order)."""
         m = self.mine
         if self.comm.size == 1:
-            o = m[self.order]
+            o = self.rows
             return GatheredNodes(self.gid, fe.x[o], fe.v[o], fe.mass[o])
         parts = self.comm.allgather((fe.x[m], fe.v[m], fe.mass[m]))
         cat = [np.concatenate([p[k] for p in parts])[self.order] for k in range(3)]
         return GatheredNodes(self.gid, np.ascontiguousarray(cat[0]),
                              np.ascontiguousarray(cat[1]), np.ascontiguousarray(cat[2]))
 
+    @classmethod
+    def one_rank(cls, fe, gids: IntArray, maps: tuple) -> NodeExchange:
+        """One rank: the exchange of the nodes ``gids`` from maps already worked out,
+        (mine, order, local, pos, rows) as :func:`_one_rank_exchange` returns them."""
+        ex = cls.__new__(cls)
+        ex.comm, ex.gid = fe.comm, gids
+        ex.mine, ex.order, ex.local, ex.pos, ex.rows = maps
+        return ex
+
+    def positions(self, fe) -> Array:
+        """Collective. The nodes' current positions (global order): :meth:`gather`'s x."""
+        if self.comm.size == 1:
+            return fe.x[self.rows]
+        return np.concatenate(self.comm.allgather(fe.x[self.mine]))[self.order]
+
     def scatter(self, fe, x: Array, v: Array) -> None:
         """Write gathered positions and velocities back into the rank's local nodes."""
         fe.x[self.local] = x[self.pos]
         fe.v[self.local] = v[self.pos]
+
+
+@numba.njit(cache=True)
+def _one_rank_exchange(global_node, n_owned, gids, mine, find_mine):  # pragma: no cover
+    """The maps of :class:`NodeExchange` on one rank, as its general path works them out:
+    ``mine`` the owned nodes (local index < ``n_owned``) among ``gids`` (sorted, unique) if
+    ``find_mine`` (:func:`owned_nodes_among`), ``order`` the argsort of their global ids,
+    ``local``/``pos`` the local nodes among gids and their rows in gids, ``rows`` =
+    mine[order]. Returns (ok, mine, order, local, pos, rows); ok False when the nodes
+    ``mine`` are not gids exactly once each (the maps are then not meaningful)."""
+    n, nn = gids.shape[0], global_node.shape[0]
+    at = np.full(nn, -1, dtype=np.int64)  # row in gids of each local node, −1: not there
+    count = 0
+    for a in range(nn):
+        if n > 0:
+            p = np.searchsorted(gids, global_node[a])
+            if p < n and gids[p] == global_node[a]:
+                at[a] = p
+                count += 1
+    local = np.empty(count, dtype=np.int64)
+    pos = np.empty(count, dtype=np.int64)
+    k = 0
+    for a in range(nn):
+        if at[a] >= 0:
+            local[k], pos[k] = a, at[a]
+            k += 1
+    if find_mine:
+        k = 0
+        for a in range(min(n_owned, nn)):
+            if at[a] >= 0:
+                k += 1
+        mine = np.empty(k, dtype=np.int64)
+        k = 0
+        for a in range(min(n_owned, nn)):
+            if at[a] >= 0:
+                mine[k] = a
+                k += 1
+    m = mine.shape[0]
+    order = np.zeros(m, dtype=np.int64)
+    rows = np.zeros(m, dtype=np.int64)
+    ok = m == n
+    seen = np.zeros(n, dtype=np.bool_)
+    for i in range(m):
+        if not ok:
+            break
+        a = mine[i]
+        p = at[a] if 0 <= a < nn else -1
+        if p < 0 or seen[p]:
+            ok = False
+        else:
+            seen[p] = True
+            order[p], rows[p] = i, a
+    return ok, mine, order, local, pos, rows
+
+
+@numba.njit(cache=True)
+def _one_rank_surface(seg_gid, global_node, n_owned, x, off_axis, tol):  # pragma: no cover
+    """One rank's slide-line surface from its boundary segments ``seg_gid`` (global node
+    ids) in one pass, as ``Simulation._surface_segments`` composes it: the sorted unique
+    node ids ``gids`` (``np.unique``), the maps of their :class:`NodeExchange`
+    (:func:`_one_rank_exchange`), the segments as rows of gids (``np.searchsorted``) and,
+    if ``off_axis``, without those whose two nodes are within ``tol`` of the symmetry axis
+    r = 0 (|x_r| ≤ tol, positions ``x`` of the local nodes). Returns (ok, gids, seg, mine,
+    order, local, pos, rows); ok False as from :func:`_one_rank_exchange` (seg then
+    without the axis filter)."""
+    flat = np.sort(seg_gid.ravel())
+    n = 0
+    for i in range(flat.shape[0]):
+        if i == 0 or flat[i] != flat[i - 1]:
+            n += 1
+    gids = np.empty(n, dtype=np.int64)
+    n = 0
+    for i in range(flat.shape[0]):
+        if i == 0 or flat[i] != flat[i - 1]:
+            gids[n] = flat[i]
+            n += 1
+    ns = seg_gid.shape[0]
+    idx = np.empty((ns, 2), dtype=np.int64)
+    for k in range(ns):
+        idx[k, 0] = np.searchsorted(gids, seg_gid[k, 0])
+        idx[k, 1] = np.searchsorted(gids, seg_gid[k, 1])
+    ok, mine, order, local, pos, rows = _one_rank_exchange(
+        global_node, n_owned, gids, np.zeros(0, dtype=np.int64), True)
+    if not ok or not off_axis or ns == 0:
+        return ok, gids, idx, mine, order, local, pos, rows
+    on = np.empty(n, dtype=np.bool_)
+    for i in range(n):
+        on[i] = np.abs(x[rows[i], 0]) <= tol
+    keep = 0
+    for k in range(ns):
+        if not (on[idx[k, 0]] and on[idx[k, 1]]):
+            keep += 1
+    seg = np.empty((keep, 2), dtype=np.int64)
+    keep = 0
+    for k in range(ns):
+        if not (on[idx[k, 0]] and on[idx[k, 1]]):
+            seg[keep, 0], seg[keep, 1] = idx[k, 0], idx[k, 1]
+            keep += 1
+    return ok, gids, seg, mine, order, local, pos, rows
+
+
+@numba.njit(cache=True)
+def active_counts(active, failed):  # pragma: no cover
+    """(number of active cells, number of active and not failed ones) of one rank."""
+    n_act = n_alive = 0
+    for c in range(active.shape[0]):
+        if active[c]:
+            n_act += 1
+            if not failed[c]:
+                n_alive += 1
+    return n_act, n_alive
 
 
 #: Ghost ids pack the owning rank above this many bits of the rank-local cell index.

@@ -32,9 +32,11 @@ from .interface import (
     NodeExchange,
     VerletPairs,
     _check_masses,
+    _one_rank_surface,
     _particle_contacts,
     _particle_slide_kernel,
-    _particle_slide_pass,
+    _particle_slide_step,
+    active_counts,
     any_point_within,
     contact_search_radius,
     fe_ghosts,
@@ -57,8 +59,9 @@ METHODS = ("fe", "sph", "coupled")
 _NO_REACH = np.zeros(0)
 
 
-#: One rank does the particle slide-line pass (search, in-cell test, correction, write-back)
-#: in one compiled call; tests switch it off to compare with the separate steps.
+#: One rank does the particle slide-line step (gather of the surface nodes, pushed-out
+#: segments, candidate pairs, search, in-cell test, correction, write-back) in one compiled
+#: call; tests switch it off to compare with the separate steps.
 _ONE_CALL_SLIDE = True
 
 
@@ -642,8 +645,15 @@ class Simulation:
         stay on it: v_r = 0)."""
         fe = self.fe
         seg_gid = self._boundary_segment_gids(alive_only=False)
+        if self.comm.size == 1 and _ONE_CALL_SLIDE:  # the same steps in one compiled pass
+            ok, gids, seg, *maps = _one_rank_surface(
+                seg_gid, fe.global_node, fe.n_owned_nodes, fe.x, self.mode == "axisymmetric",
+                self._wall_tol)
+            if not ok:
+                raise ValueError("NodeExchange: the owners of the nodes do not cover gids")
+            return gids, NodeExchange.one_rank(fe, gids, maps), seg
         gids = np.unique(seg_gid)
-        exchange = NodeExchange(fe, gids, owned_nodes_among(fe, gids))
+        exchange = NodeExchange(fe, gids)
         seg = self._off_axis(np.searchsorted(gids, seg_gid).reshape(-1, 2), exchange)
         return gids, exchange, seg
 
@@ -652,7 +662,7 @@ class Simulation:
         symmetry axis in axisymmetric mode (their nodes stay on it: v_r = 0)."""
         if self.mode != "axisymmetric" or seg.shape[0] == 0:
             return seg
-        on_axis = np.abs(exchange.gather(self.fe).x[:, 0]) <= self._wall_tol
+        on_axis = np.abs(exchange.positions(self.fe)[:, 0]) <= self._wall_tol
         return seg[~(on_axis[seg[:, 0]] & on_axis[seg[:, 1]])]
 
     def _boundary_segment_gids(self, alive_only: bool) -> np.ndarray:
@@ -660,15 +670,18 @@ class Simulation:
         and not failed ones, kept until the numbers of such cells change (the particles'
         slide lines and the body contacts share it while no cell has failed)."""
         fe = self.fe
-        alive = fe.active & ~fe.failed
-        n_act, n_alive = self._sum_counts(int(fe.active.sum()), int(alive.sum()))
+        if self.comm.size == 1:
+            n_act, n_alive = active_counts(fe.active, fe.failed)
+        else:
+            n_act, n_alive = self._sum_counts(*active_counts(fe.active, fe.failed))
         use_alive = alive_only and n_alive != n_act
         key = (n_act, n_alive if use_alive else -1)
         cached = self._boundary_cache.get(use_alive)
         if cached is None or cached[0] != key:
             if self._boundary is None:
                 self._boundary = BoundaryTracker(fe)
-            cached = (key, self._boundary.segments(alive if use_alive else fe.active))
+            cached = (key, self._boundary.segments(fe.active & ~fe.failed if use_alive
+                                                   else fe.active))
             self._boundary_cache[use_alive] = cached
         return cached[1]
 
@@ -730,47 +743,57 @@ class Simulation:
             gids, exchange, seg = self._segments
             if seg.shape[0] == 0:
                 return
-            nodes = exchange.gather(fe)
             reach = self.particle_radius()
             R = self._particle_radius_max()
-            # Segments pushed out by the largest radius (each with its own two nodes).
-            length, nrm, shifted, mid = shifted_segments(nodes.x, seg, R)
-            if not (length > 0.0).all():
-                k = int(np.flatnonzero(~(length > 0.0))[0])
-                raise ValueError(f"slide lines: FE surface segment {k} (global nodes "
-                                 f"{gids[seg[k]].tolist()}) has zero length")
-            ns = seg.shape[0]
-            # Candidate (particle, segment) pairs from a Verlet list over the pushed-out
-            # segments' midpoints, kept while the FE surface is the same one.
-            radius = float(np.hypot((0.5 + XI_TOL_DEFAULT) * length.max(), 2.0 * R)) * (
-                1.0 + 1e-12)  # contact_search_radius with the depth limit 2R
-            ps, ks = self._slide_pairs.pairs(P.x, mid, radius, key=self._segments_version)
-            # Centre within its own radius outside the segment, or inside an active cell:
-            # the cell test is needed only where the distance does not decide (the same
-            # particles on every rank: nodes and particles are replicated here).
             move = bool(self.settings.slide_positions)
             px, pv = P.x, P.v  # views of the particle buffers, corrected in place
             one_call = self.comm.size == 1 and _ONE_CALL_SLIDE
-            if one_call:  # search, correction and write-back in one compiled call
-                status, sl, sg, energy = _particle_slide_pass(
-                    ps, ks, px, pv, P.m, self._shifted_pairs(ns), shifted, reach, R,
-                    XI_TOL_DEFAULT, fe.x, fe.v, fe.cells, fe.active, fe.fixed,
-                    self._wall_points, self._wall_normals, nodes.x, nodes.v, nodes.m, seg,
-                    nrm, move, exchange.local, exchange.pos)
-                if status == -3:
-                    return
+            if one_call:  # gather, surface, candidates, pass and write-back in one call
+                sp = self._slide_pairs
+                key = self._segments_version
+                bad, status, sl, sg, energy, rebuilt, *state = _particle_slide_step(
+                    exchange.rows, seg, fe.x, fe.v, fe.mass, px, pv, P.m, reach, R,
+                    XI_TOL_DEFAULT, fe.cells, fe.active, fe.fixed, self._wall_points,
+                    self._wall_normals, move, exchange.local, exchange.pos, *sp.state(key))
+                if rebuilt:
+                    sp.adopt(key, *state)
+                nodes = None  # (not kept: gathered again for an error report)
             else:
+                nodes = exchange.gather(fe)
+                # Segments pushed out by the largest radius (each with its own two nodes).
+                length, nrm, shifted, mid = shifted_segments(nodes.x, seg, R)
+                bad = -1 if (length > 0.0).all() else int(np.flatnonzero(~(length > 0.0))[0])
+            if bad >= 0:
+                raise ValueError(f"slide lines: FE surface segment {bad} (global nodes "
+                                 f"{gids[seg[bad]].tolist()}) has zero length")
+            if not one_call:
+                ns = seg.shape[0]
+                # Candidate (particle, segment) pairs from a Verlet list over the pushed-out
+                # segments' midpoints, kept while the FE surface is the same one.
+                radius = float(np.hypot((0.5 + XI_TOL_DEFAULT) * length.max(), 2.0 * R)) * (
+                    1.0 + 1e-12)  # contact_search_radius with the depth limit 2R
+                ps, ks = self._slide_pairs.pairs(P.x, mid, radius,
+                                                 key=self._segments_version)
+                # Centre within its own radius outside the segment, or inside an active
+                # cell: the cell test is needed only where the distance does not decide (the
+                # same particles on every rank: nodes and particles are replicated here).
                 best_k, best_d, any_hit, ask = _particle_contacts(
                     ps, ks, P.x, self._shifted_pairs(ns), shifted, reach, R, XI_TOL_DEFAULT)
-                if not any_hit:
-                    return
-                inside = np.zeros(P.n, dtype=bool)
-                if ask.size:
-                    inside[ask] = self._particles_in_cells(ask)
-                status, sl, sg, energy = _particle_slide_kernel(
-                    px, pv, P.m, reach, R, best_k, best_d, inside, self._wall_points,
-                    self._wall_normals, nodes.x, nodes.v, nodes.m, seg, nrm, move)
+                status = -1 if any_hit else -3
+                if any_hit:
+                    inside = np.zeros(P.n, dtype=bool)
+                    if ask.size:
+                        inside[ask] = self._particles_in_cells(ask)
+                    status, sl, sg, energy = _particle_slide_kernel(
+                        px, pv, P.m, reach, R, best_k, best_d, inside, self._wall_points,
+                        self._wall_normals, nodes.x, nodes.v, nodes.m, seg, nrm, move)
+                    energy = float(energy.sum())
+            if status == -3:  # no contact
+                return
             if status >= 0:  # a massless point: report it as slide_line_apply does
+                if nodes is None:  # (one call: nothing was changed)
+                    nodes = exchange.gather(fe)
+                    nrm = shifted_segments(nodes.x, seg, R)[1]
                 xs = P.x[sl] - reach[sl, None] * nrm[sg]
                 ms = np.where(self._particle_on_wall(sl), np.inf, P.m[sl])
                 _check_masses(ms, nodes.m, np.arange(sl.size), seg[sg, 0], seg[sg, 1], xs,
@@ -785,7 +808,7 @@ class Simulation:
             if not one_call:  # (one call: written back by the pass)
                 write_back_nodes(fe.x, fe.v, nodes.x, nodes.v, exchange.local, exchange.pos,
                                  fe.fixed)
-            self.booked_particles["slide_line"] += float(energy.sum())
+            self.booked_particles["slide_line"] += energy
             self.slide_line_pairs += int(sl.size)
 
     def _shifted_pairs(self, ns: int) -> np.ndarray:

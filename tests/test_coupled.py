@@ -281,9 +281,12 @@ PARTICLE_STAGES = ("sph_rates", "neighbours", "ghosts", "slide_lines")
 
 
 def test_one_call_slide_pass_equals_separate_steps(monkeypatch):
-    """The one-rank slide-line pass in one compiled call (search, in-cell test, correction,
-    write-back into the FE nodes) leaves the coupled Taylor run where the separate steps
-    leave it, bit for bit, after pairs have been corrected."""
+    """The one-rank slide lines in compiled calls (the surface rebuilt in one pass; each step's
+    gather, pushed-out segments, candidate list, search, in-cell test, correction and
+    write-back into the FE nodes in one call) leave the coupled Taylor run where the
+    separate steps leave it, bit for bit, after surfaces have been rebuilt and pairs
+    corrected: particles, nodes, booked energy, the surface and its node maps, and the
+    candidate list's state."""
     import fesph_fenicsx.solver as solver
 
     comm = MPI.COMM_WORLD
@@ -296,13 +299,60 @@ def test_one_call_slide_pass_equals_separate_steps(monkeypatch):
         sim = Simulation(taylor_scene(comm, 1), Settings(method="coupled", end_time=6e-6,
                                                           rest_fraction=None))
         sim.run()
+        gids, ex, seg = sim._segments if sim._segments is not None else sim._surface_segments()
+        sp = sim._slide_pairs
         out.append((sim.particles.x.copy(), sim.particles.v.copy(), sim.fe.x.copy(),
-                    sim.fe.v.copy(), sim.slide_line_pairs, sim.booked_particles["slide_line"]))
+                    sim.fe.v.copy(), gids, seg, ex.mine, ex.order, ex.local, ex.pos, sp.a, sp.b,
+                    sp._xa0, sp._xb0,
+                    (sim.slide_line_pairs, sim.booked_particles["slide_line"], sim.conversions,
+                     sp.n_builds, sp._radius, sp._key)))
     a, b = out
-    assert a[4] == b[4] > 0
-    assert a[5] == b[5]
-    for u, w in zip(a[:4], b[:4]):
-        assert u.shape == w.shape and np.array_equal(u, w)
+    assert a[-1] == b[-1] and a[-1][0] > 0 and a[-1][2] > 3, (a[-1], b[-1])
+    for u, w in zip(a[:-1], b[:-1]):
+        assert u.shape == w.shape and u.dtype == w.dtype and np.array_equal(u, w)
+
+
+def _run_to_slide_contact(one_call: bool) -> Simulation:
+    """A coupled Taylor run stepped until its slide lines corrected pairs (particles are
+    still inside the pushed-out surface: the correction moves velocities only), with the
+    slide-line path chosen."""
+    import fesph_fenicsx.solver as solver
+
+    solver._ONE_CALL_SLIDE = one_call
+    sim = Simulation(taylor_scene(MPI.COMM_SELF, 1), Settings(method="coupled", end_time=1.0,
+                                                              rest_fraction=None))
+    while sim.slide_line_pairs == 0:
+        sim.step()
+    return sim
+
+
+@pytest.mark.parametrize("fault", ["zero_length", "massless"])
+def test_one_call_slide_lines_report_faults_as_the_separate_steps(monkeypatch, fault):
+    """The one-rank slide lines in one call stop with the error of the separate steps: a
+    surface segment of zero length (its global nodes named) or a massless node in a contact
+    pair (the pair, slave and nodes named), before anything moves."""
+    import fesph_fenicsx.solver as solver
+
+    monkeypatch.setattr(solver, "_ONE_CALL_SLIDE", True)  # restored after the test
+    errors = []
+    for one_call in (True, False):
+        sim = _run_to_slide_contact(one_call)
+        _, ex, seg = sim._segments
+        rows = ex.mine[ex.order]
+        fe, P = sim.fe, sim.particles
+        if fault == "zero_length":
+            fe.x[rows[seg[3, 1]]] = fe.x[rows[seg[3, 0]]]
+        else:
+            fe.mass[rows] = 0.0
+        before = [u.copy() for u in (fe.x, fe.v, P.x, P.v)]
+        with pytest.raises(ValueError) as err:
+            sim._slide_lines()
+        for u, w in zip(before, (fe.x, fe.v, P.x, P.v)):
+            assert np.array_equal(u, w)
+        errors.append((type(err.value), str(err.value)))
+    assert errors[0] == errors[1]
+    assert ("segment 3 (global nodes" in errors[0][1] if fault == "zero_length"
+            else "needs a mass > 0" in errors[0][1]), errors[0]
 
 
 def test_particle_radius_follows_the_particle_set():

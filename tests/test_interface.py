@@ -482,3 +482,125 @@ def test_particle_slide_pass_equals_search_then_correction(seed, move_positions)
                                         wall_p, wall_n, xn.copy(), vn3, mn0, seg, nrm, True)
     assert status == 0
     assert np.array_equal(pv3, pv) and np.array_equal(vn3, vn) and np.array_equal(px3, px)
+
+
+def test_numpy_sum_is_numpy_sum_bit_for_bit():
+    """The compiled sum the one-rank slide step books its energy with is ``a.sum()`` to the
+    bit: every length through the pairwise blocks (< 8, ≤ 128, halves) and NumPy's buffer
+    chunks of 8192, mixed signs and magnitudes, signed zeros, empty."""
+    from fesph_fenicsx.interface import _numpy_sum
+
+    rng = np.random.default_rng(11)
+    sizes = [*range(0, 300), 1000, 8191, 8192, 8193, 9000, 20000, 50000]
+    for n in sizes:
+        for t in range(3):
+            a = rng.standard_normal(n) * np.exp(rng.uniform(-20.0, 20.0, n))
+            if t == 0:
+                a = np.abs(a)  # energies are ≥ 0
+            want, got = a.sum(), _numpy_sum(a)
+            assert got == want and np.signbit(got) == np.signbit(want), (n, t)
+    for a in (np.array([-0.0]), np.full(9, -0.0), np.full(200, -0.0), np.zeros(0)):
+        assert _numpy_sum(a) == a.sum() and np.signbit(_numpy_sum(a)) == np.signbit(a.sum())
+
+
+def _slide_scene(rng, nn=12, n=40):
+    """FE nodes (a wavy surface along y = 0, the body below, within more nodes that are not
+    on it), particles above and in it, the nodes' rows and the surface segments."""
+    n_fe = nn + 7
+    fx = rng.uniform(0.0, 11.0, (n_fe, 2))
+    fx[:, 1] -= 12.0
+    rows = rng.permutation(n_fe)[:nn]  # the surface nodes' rows in the FE arrays
+    fx[rows] = np.stack([np.linspace(0.0, 11.0, nn), 0.2 * rng.standard_normal(nn)], axis=1)
+    fv = rng.standard_normal((n_fe, 2))
+    fm = rng.uniform(0.5, 2.0, n_fe)
+    seg = np.stack([np.arange(nn - 1), np.arange(1, nn)], axis=1)
+    reach = rng.uniform(0.2, 0.4, n)
+    px = np.stack([rng.uniform(0.5, 10.5, n), rng.uniform(-0.5, 0.9, n)], axis=1)
+    pv = rng.standard_normal((n, 2)) - [0.0, 1.0]
+    pm = rng.uniform(0.5, 2.0, n)
+    px[:3, 0] = reach[:3] + 1e-12  # three particles touching the wall x = 0
+    # FE cells: each surface segment with a node below (some particles inside them)
+    below = np.setdiff1d(np.arange(n_fe), rows)
+    cells = np.stack([rows[seg[:, 0]], below[np.arange(nn - 1) % below.size],
+                      rows[seg[:, 1]]], axis=1)
+    fx[below] = np.stack([np.linspace(0.5, 10.5, below.size), np.full(below.size, -1.5)], 1)
+    active = rng.uniform(size=cells.shape[0]) < 0.8
+    fixed = np.zeros((n_fe, 2), dtype=bool)
+    fixed[rows[0], 0] = True
+    return fx, fv, fm, rows, seg, px, pv, pm, reach, cells, active, fixed
+
+
+@pytest.mark.parametrize("move_positions", [False, True])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_particle_slide_step_equals_its_separate_steps(seed, move_positions):
+    """The one-rank slide-line step in one call (gather, pushed-out segments, zero-length
+    check, search radius, Verlet candidates, pass) leaves particles, FE nodes, the
+    list's state and the booked energy bit for bit where the separate steps leave them
+    (NodeExchange-style gather, shifted_segments, contact_search_radius, VerletPairs.pairs,
+    _particle_slide_pass), over a few steps with reuse, a key change and a rebuild; a
+    zero-length segment is reported with nothing changed."""
+    from fesph_fenicsx.interface import (
+        XI_TOL_DEFAULT,
+        VerletPairs,
+        _particle_slide_pass,
+        _particle_slide_step,
+        contact_search_radius,
+        shifted_segments,
+    )
+
+    rng = np.random.default_rng(seed)
+    fx, fv, fm, rows, seg, px, pv, pm, reach, cells, active, fixed = _slide_scene(rng)
+    R = float(reach.max())
+    ns = seg.shape[0]
+    wall_p, wall_n = np.array([[0.0, 0.0]]), np.array([[1.0, 0.0]])
+    local, pos = rows[np.argsort(rows)], np.argsort(rows)  # (as NodeExchange: sorted local)
+    a = [fx.copy(), fv.copy(), px.copy(), pv.copy(), VerletPairs()]  # one call
+    b = [fx.copy(), fv.copy(), px.copy(), pv.copy(), VerletPairs()]  # separate steps
+    applied = 0
+    for step, key in enumerate((0, 0, 0, 1, 1, 1)):
+        for s in (a, b):  # the same motion for both
+            s[2] += 0.002 * np.sin(np.arange(px.size) + step).reshape(-1, 2)
+            s[0][rows, 1] += 0.001 * step
+        if step == 5:  # far jump of a particle: a rebuild with the same key
+            for s in (a, b):
+                s[2][5] += [0.0, 2.0]
+        # one call
+        ax, av, apx, apv, vp = a
+        bad, status, sl, sg, energy, rebuilt, *state = _particle_slide_step(
+            rows, seg, ax, av, fm, apx, apv, pm, reach, R, XI_TOL_DEFAULT, cells, active,
+            fixed, wall_p, wall_n, move_positions, local, pos, *vp.state(key))
+        if rebuilt:
+            vp.adopt(key, *state)
+        # separate steps
+        bx, bv, bpx, bpv, vq = b
+        xn, vn, mn = bx[rows], bv[rows], fm[rows]
+        length, nrm, shifted, mid = shifted_segments(xn, seg, R)
+        assert (length > 0.0).all() and bad == -1
+        radius = contact_search_radius(length, np.full(ns, 2.0 * R))
+        ps, ks = vq.pairs(bpx, mid, radius, key=key)
+        s2 = np.stack([np.arange(ns), ns + np.arange(ns)], axis=1)
+        status2, sl2, sg2, e2 = _particle_slide_pass(
+            ps, ks, bpx, bpv, pm, s2, shifted, reach, R, XI_TOL_DEFAULT, bx, bv, cells,
+            active, fixed, wall_p, wall_n, xn, vn, mn, seg, nrm, move_positions, local, pos)
+        assert status == status2 and np.array_equal(sl, sl2) and np.array_equal(sg, sg2)
+        assert energy == e2.sum() and energy >= 0.0
+        for u, w in zip(a[:4], b[:4]):
+            assert np.array_equal(u, w)
+        assert vp.n_builds == vq.n_builds and vp._radius == vq._radius
+        assert np.array_equal(vp.a, vq.a) and np.array_equal(vp.b, vq.b)
+        assert np.array_equal(vp._xa0, vq._xa0) and np.array_equal(vp._xb0, vq._xb0)
+        applied += sl.size
+    # built, rebuilt for key 1 and after the jump (and after corrections that moved
+    # particles past the skin), reused otherwise
+    assert applied > 0 and a[4].n_builds >= 3
+    assert move_positions or a[4].n_builds == 3
+    # a zero-length segment: its index, nothing moved, the list untouched
+    ax, av, apx, apv, vp = a
+    ax[rows[4]] = ax[rows[3]]
+    before = [u.copy() for u in (ax, av, apx, apv)]
+    bad, status, sl, *_, rebuilt, _, _, _, _, _ = _particle_slide_step(
+        rows, seg, ax, av, fm, apx, apv, pm, reach, R, XI_TOL_DEFAULT, cells, active, fixed,
+        wall_p, wall_n, move_positions, local, pos, *vp.state(2))
+    assert bad == 3 and status == -3 and sl.size == 0 and not rebuilt
+    for u, w in zip(before, (ax, av, apx, apv)):
+        assert np.array_equal(u, w)

@@ -150,6 +150,46 @@ def test_verlet_pairs_reuse_and_rebuild_triggers():
     assert vp.n_builds == 7
 
 
+def test_compiled_verlet_candidates_follow_verlet_pairs():
+    """_verlet_candidates (the list inside the one-rank slide step) makes the decisions of
+    VerletPairs.pairs on the state VerletPairs.state gives and VerletPairs.adopt takes back:
+    the same pairs, reference positions, build radius and build count over random moves, a
+    far jump, key changes, set sizes that change and empty sets."""
+    from fesph_fenicsx.interface import _verlet_candidates
+
+    rng = np.random.default_rng(SEED + 15)
+    radius, skin = 0.1, 0.25
+    xa, xb = rng.uniform(0.0, 1.0, (150, 2)), rng.uniform(0.0, 1.0, (40, 2))
+    ref, vp = VerletPairs(skin=skin), VerletPairs(skin=skin)
+    reused = 0
+    for it in range(40):
+        xa, xb = jiggle(rng, xa, 0.003), jiggle(rng, xb, 0.003)
+        key = it // 15
+        if it == 7:
+            xa[3] += 0.2  # far jump
+        if it == 20:
+            xa = xa[:-2]  # set a shrinks
+        if it == 25:
+            xb = np.concatenate([xb, xb[:1] + 0.01])  # set b grows
+        r = radius * (1.0 + 0.01 * np.sin(it))
+        if it in (30, 31):
+            xa_, xb_ = (np.zeros((0, 2)), xb) if it == 30 else (xa, np.zeros((0, 2)))
+        else:
+            xa_, xb_ = xa, xb
+        a, b = ref.pairs(xa_, xb_, r, key=key)
+        rebuilt, *state = _verlet_candidates(xa_, xb_, r, *vp.state(key))
+        if rebuilt:
+            vp.adopt(key, *state)
+        else:
+            reused += 1
+            assert state[0] is vp.a and state[1] is vp.b
+        assert vp.n_builds == ref.n_builds, it
+        assert np.array_equal(vp.a, a) and np.array_equal(vp.b, b)
+        assert vp._radius == ref._radius
+        assert np.array_equal(vp._xa0, ref._xa0) and np.array_equal(vp._xb0, ref._xb0)
+    assert reused > 10 and ref.n_builds > 5
+
+
 def test_verlet_pairs_empty_sets_and_bad_skin():
     """An empty point set gives no pairs, and a negative skin raises ValueError."""
     rng = np.random.default_rng(SEED + 2)
@@ -463,6 +503,117 @@ def test_node_exchange_equals_gather_and_scatter_nodes():
     scatter_nodes(fe, b, x_new, v_new)
     assert np.array_equal(fe.x, x1) and np.array_equal(fe.v, v1)
     assert comm.allreduce(int((x1 != x0).any(axis=1).sum())) >= gids.size
+
+
+class _AloneOfTwo:
+    """A communicator that says it has two ranks but is alone (allgather gives this rank's
+    part only): the general, distributed code paths run on one rank's data."""
+
+    size, rank = 2, 0
+
+    def allgather(self, obj):
+        return [obj]
+
+
+def _general(fe):
+    """The FE fields of ``fe`` under a :class:`_AloneOfTwo` communicator."""
+    return types.SimpleNamespace(comm=_AloneOfTwo(), global_node=fe.global_node,
+                                 n_owned_nodes=fe.n_owned_nodes, cells=fe.cells,
+                                 orientation=fe.orientation, x=fe.x, v=fe.v, mass=fe.mass)
+
+
+def test_one_rank_boundary_tracker_equals_the_general_path():
+    """On one rank BoundaryTracker.segments counts the edges in one compiled pass: the same
+    segments (values, orientation, order, dtype) as its general allgather path, for random
+    masks, the whole mesh and none; a mask of the wrong size is refused."""
+    from fesph_fenicsx.interface import BoundaryTracker
+
+    fe = Simulation(taylor_scene(MPI.COMM_SELF, 1), Settings(method="fe")).fe
+    fast, general = BoundaryTracker(fe), BoundaryTracker(_general(fe))
+    rng = np.random.default_rng(SEED + 11)
+    for keep in (1.0, 0.97, 0.7, 0.3, 0.02, 0.0):
+        mask = rng.uniform(size=fe.n_cells) < keep
+        got, want = fast.segments(mask), general.segments(mask)
+        assert got.dtype == want.dtype and got.shape == want.shape
+        assert np.array_equal(got, want), keep
+    with pytest.raises(ValueError, match="mask"):
+        fast.segments(np.ones(fe.n_cells - 1, dtype=bool))
+
+
+def test_one_rank_node_exchange_equals_the_general_path():
+    """On one rank NodeExchange works out its maps in one compiled pass: the same mine,
+    order, local and pos as its general path, its gather and positions move the same
+    values, for random node sets (given mine or not, empty); nodes that do not cover gids
+    raise the same ValueError."""
+    from fesph_fenicsx.interface import NodeExchange, owned_nodes_among
+
+    fe = Simulation(taylor_scene(MPI.COMM_SELF, 1), Settings(method="fe")).fe
+    fe.v[:] = np.arange(fe.v.size).reshape(-1, 2)
+    rng = np.random.default_rng(SEED + 12)
+    for size in (0, 1, 60, fe.n_nodes):
+        gids = np.unique(rng.choice(fe.n_nodes, size, replace=False)).astype(np.int64)
+        for mine in (None, owned_nodes_among(fe, gids)):
+            a, b = NodeExchange(fe, gids, mine), NodeExchange(_general(fe), gids, mine)
+            for name in ("gid", "mine", "order", "local", "pos"):
+                assert np.array_equal(getattr(a, name), getattr(b, name)), name
+            assert np.array_equal(a.rows, b.mine[b.order])
+            ga, gb = a.gather(fe), b.gather(_general(fe))
+            for name in ("gid", "x", "v", "m"):
+                assert np.array_equal(getattr(ga, name), getattr(gb, name)), name
+            assert np.array_equal(a.positions(fe), gb.x)
+            assert np.array_equal(b.positions(_general(fe)), gb.x)
+    gids = np.array([3, 5, 9], dtype=np.int64)
+    local = owned_nodes_among(fe, gids)
+    other = int(np.flatnonzero(~np.isin(fe.global_node, gids))[0])
+    for bad in (local[:2], local[[0, 1, 1]], np.array([local[0], local[1], other])):
+        for f in (fe, _general(fe)):
+            with pytest.raises(ValueError, match="do not cover gids"):
+                NodeExchange(f, gids, bad)
+
+
+def test_one_rank_surface_equals_its_numpy_composition():
+    """The one-pass slide-line surface of one rank equals Simulation._surface_segments' general
+    composition (np.unique, NodeExchange, np.searchsorted, the symmetry-axis filter on the
+    gathered positions) for the boundaries of random regions of the Taylor mesh, with nodes
+    put on the axis and off it."""
+    from fesph_fenicsx.interface import BoundaryTracker, NodeExchange, _one_rank_surface
+
+    fe = Simulation(taylor_scene(MPI.COMM_SELF, 1), Settings(method="fe")).fe
+    tracker = BoundaryTracker(fe)
+    rng = np.random.default_rng(SEED + 13)
+    tol = 1e-9
+    dropped = 0
+    for keep in (1.0, 0.9, 0.5, 0.0):
+        x = fe.x.copy()
+        near = x[:, 0] < 0.3 * x[:, 0].max()
+        x[near & (rng.uniform(size=fe.n_nodes) < 0.5), 0] = rng.choice([0.0, tol, -tol])
+        seg_gid = tracker.segments(rng.uniform(size=fe.n_cells) < keep)
+        for off_axis in (False, True):
+            ok, gids, seg, *maps = _one_rank_surface(seg_gid, fe.global_node, fe.n_owned_nodes,
+                                                     x, off_axis, tol)
+            want_gids = np.unique(seg_gid)
+            ex = NodeExchange(_general(fe), want_gids)
+            want = np.searchsorted(want_gids, seg_gid).reshape(-1, 2)
+            if off_axis and want.shape[0]:
+                on = np.abs(np.concatenate([x[ex.mine]])[ex.order][:, 0]) <= tol
+                want = want[~(on[want[:, 0]] & on[want[:, 1]])]
+                dropped += int(seg_gid.shape[0] - want.shape[0])
+            assert ok and np.array_equal(gids, want_gids)
+            assert seg.dtype == want.dtype and np.array_equal(seg, want)
+            for got, name in zip(maps, ("mine", "order", "local", "pos")):
+                assert np.array_equal(got, getattr(ex, name)), name
+            assert np.array_equal(maps[4], ex.mine[ex.order])
+    assert dropped > 0
+
+
+def test_active_counts_match_numpy():
+    from fesph_fenicsx.interface import active_counts
+
+    rng = np.random.default_rng(SEED + 14)
+    for n in (0, 1, 500):
+        active, failed = rng.uniform(size=n) < 0.7, rng.uniform(size=n) < 0.2
+        assert active_counts(active, failed) == (int(active.sum()),
+                                                 int((active & ~failed).sum()))
 
 
 def test_sliding_surface_candidates_match_the_node_classification():
