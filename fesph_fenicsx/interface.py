@@ -1349,13 +1349,23 @@ def _one_rank_exchange(global_node, n_owned, gids, mine, find_mine):  # pragma: 
     ``mine`` are not gids exactly once each (the maps are then not meaningful)."""
     n, nn = gids.shape[0], global_node.shape[0]
     at = np.full(nn, -1, dtype=np.int64)  # row in gids of each local node, −1: not there
-    count = 0
     for a in range(nn):
         if n > 0:
             p = np.searchsorted(gids, global_node[a])
             if p < n and gids[p] == global_node[a]:
                 at[a] = p
-                count += 1
+    return _exchange_maps(at, n, n_owned, mine, find_mine)
+
+
+@numba.njit(cache=True)
+def _exchange_maps(at, n, n_owned, mine, find_mine):  # pragma: no cover
+    """:func:`_one_rank_exchange` from ``at``, the row among the n gids of each local node
+    (−1: not among them)."""
+    nn = at.shape[0]
+    count = 0
+    for a in range(nn):
+        if at[a] >= 0:
+            count += 1
     local = np.empty(count, dtype=np.int64)
     pos = np.empty(count, dtype=np.int64)
     k = 0
@@ -1401,25 +1411,59 @@ def _one_rank_surface(seg_gid, global_node, n_owned, x, off_axis, tol):  # pragm
     if ``off_axis``, without those whose two nodes are within ``tol`` of the symmetry axis
     r = 0 (|x_r| ≤ tol, positions ``x`` of the local nodes). Returns (ok, gids, seg, mine,
     order, local, pos, rows); ok False as from :func:`_one_rank_exchange` (seg then
-    without the axis filter)."""
-    flat = np.sort(seg_gid.ravel())
-    n = 0
-    for i in range(flat.shape[0]):
-        if i == 0 or flat[i] != flat[i - 1]:
-            n += 1
-    gids = np.empty(n, dtype=np.int64)
-    n = 0
-    for i in range(flat.shape[0]):
-        if i == 0 or flat[i] != flat[i - 1]:
-            gids[n] = flat[i]
-            n += 1
-    ns = seg_gid.shape[0]
+    without the axis filter).
+
+    The ids are numbered through a table over their range (one rank's global ids are
+    0 … N − 1); ids spread much wider than their count are sorted and looked up instead.
+    """
+    flat = seg_gid.ravel()
+    nn, ns = global_node.shape[0], seg_gid.shape[0]
+    lo, hi = 0, -1
+    if flat.shape[0] > 0:
+        lo, hi = flat.min(), flat.max()
+        if nn > 0:
+            lo, hi = min(lo, global_node.min()), max(hi, global_node.max())
+    at = np.full(nn, -1, dtype=np.int64)  # row in gids of each local node, −1: not there
     idx = np.empty((ns, 2), dtype=np.int64)
-    for k in range(ns):
-        idx[k, 0] = np.searchsorted(gids, seg_gid[k, 0])
-        idx[k, 1] = np.searchsorted(gids, seg_gid[k, 1])
-    ok, mine, order, local, pos, rows = _one_rank_exchange(
-        global_node, n_owned, gids, np.zeros(0, dtype=np.int64), True)
+    if hi - lo < 4 * (flat.shape[0] + nn) + 64:  # a table over the id range
+        slot = np.full(hi - lo + 1, -1, dtype=np.int64)
+        for g in flat:
+            slot[g - lo] = 0
+        n = 0
+        for j in range(slot.shape[0]):
+            if slot[j] == 0:
+                slot[j] = n
+                n += 1
+        gids = np.empty(n, dtype=np.int64)
+        for j in range(slot.shape[0]):
+            if slot[j] >= 0:
+                gids[slot[j]] = lo + j
+        for k in range(ns):
+            idx[k, 0], idx[k, 1] = slot[seg_gid[k, 0] - lo], slot[seg_gid[k, 1] - lo]
+        for a in range(nn):
+            if lo <= global_node[a] <= hi:  # (always, unless there is no segment)
+                at[a] = slot[global_node[a] - lo]
+    else:  # sorted, then looked up
+        srt = np.sort(flat)
+        n = 0
+        for i in range(srt.shape[0]):
+            if i == 0 or srt[i] != srt[i - 1]:
+                n += 1
+        gids = np.empty(n, dtype=np.int64)
+        n = 0
+        for i in range(srt.shape[0]):
+            if i == 0 or srt[i] != srt[i - 1]:
+                gids[n] = srt[i]
+                n += 1
+        for k in range(ns):
+            idx[k, 0] = np.searchsorted(gids, seg_gid[k, 0])
+            idx[k, 1] = np.searchsorted(gids, seg_gid[k, 1])
+        for a in range(nn):
+            p = np.searchsorted(gids, global_node[a]) if n > 0 else 0
+            if p < n and gids[p] == global_node[a]:
+                at[a] = p
+    ok, mine, order, local, pos, rows = _exchange_maps(at, n, n_owned,
+                                                       np.zeros(0, dtype=np.int64), True)
     if not ok or not off_axis or ns == 0:
         return ok, gids, idx, mine, order, local, pos, rows
     on = np.empty(n, dtype=np.bool_)

@@ -744,19 +744,20 @@ class Simulation:
             if seg.shape[0] == 0:
                 return
             reach = self.particle_radius()
-            R = self._particle_radius_max()
+            R = self._radius_max  # (_particle_radius_max(), kept with reach)
             move = bool(self.settings.slide_positions)
             px, pv = P.x, P.v  # views of the particle buffers, corrected in place
             one_call = self.comm.size == 1 and _ONE_CALL_SLIDE
             if one_call:  # gather, surface, candidates, pass and write-back in one call
                 sp = self._slide_pairs
                 key = self._segments_version
-                bad, status, sl, sg, energy, rebuilt, *state = _particle_slide_step(
+                out = _particle_slide_step(
                     exchange.rows, seg, fe.x, fe.v, fe.mass, px, pv, P.m, reach, R,
                     XI_TOL_DEFAULT, fe.cells, fe.active, fe.fixed, self._wall_points,
                     self._wall_normals, move, exchange.local, exchange.pos, *sp.state(key))
-                if rebuilt:
-                    sp.adopt(key, *state)
+                bad, status, sl, sg, energy = out[:5]
+                if out[5]:  # the candidate list was rebuilt
+                    sp.adopt(key, *out[6:])
                 nodes = None  # (not kept: gathered again for an error report)
             else:
                 nodes = exchange.gather(fe)

@@ -575,7 +575,8 @@ def test_one_rank_surface_equals_its_numpy_composition():
     """The one-pass slide-line surface of one rank equals Simulation._surface_segments' general
     composition (np.unique, NodeExchange, np.searchsorted, the symmetry-axis filter on the
     gathered positions) for the boundaries of random regions of the Taylor mesh, with nodes
-    put on the axis and off it."""
+    put on the axis and off it; with the mesh's global ids (numbered through a table) and
+    with ids spread wide (sorted and looked up)."""
     from fesph_fenicsx.interface import BoundaryTracker, NodeExchange, _one_rank_surface
 
     fe = Simulation(taylor_scene(MPI.COMM_SELF, 1), Settings(method="fe")).fe
@@ -583,26 +584,30 @@ def test_one_rank_surface_equals_its_numpy_composition():
     rng = np.random.default_rng(SEED + 13)
     tol = 1e-9
     dropped = 0
-    for keep in (1.0, 0.9, 0.5, 0.0):
-        x = fe.x.copy()
-        near = x[:, 0] < 0.3 * x[:, 0].max()
-        x[near & (rng.uniform(size=fe.n_nodes) < 0.5), 0] = rng.choice([0.0, tol, -tol])
-        seg_gid = tracker.segments(rng.uniform(size=fe.n_cells) < keep)
-        for off_axis in (False, True):
-            ok, gids, seg, *maps = _one_rank_surface(seg_gid, fe.global_node, fe.n_owned_nodes,
-                                                     x, off_axis, tol)
-            want_gids = np.unique(seg_gid)
-            ex = NodeExchange(_general(fe), want_gids)
-            want = np.searchsorted(want_gids, seg_gid).reshape(-1, 2)
-            if off_axis and want.shape[0]:
-                on = np.abs(np.concatenate([x[ex.mine]])[ex.order][:, 0]) <= tol
-                want = want[~(on[want[:, 0]] & on[want[:, 1]])]
-                dropped += int(seg_gid.shape[0] - want.shape[0])
-            assert ok and np.array_equal(gids, want_gids)
-            assert seg.dtype == want.dtype and np.array_equal(seg, want)
-            for got, name in zip(maps, ("mine", "order", "local", "pos")):
-                assert np.array_equal(got, getattr(ex, name)), name
-            assert np.array_equal(maps[4], ex.mine[ex.order])
+    for spread in (1, 1000):
+        gn = fe.global_node * spread + 7  # (monotonic: the same order)
+        general = types.SimpleNamespace(comm=_AloneOfTwo(), global_node=gn,
+                                        n_owned_nodes=fe.n_owned_nodes)
+        for keep in (1.0, 0.9, 0.5, 0.0):
+            x = fe.x.copy()
+            near = x[:, 0] < 0.3 * x[:, 0].max()
+            x[near & (rng.uniform(size=fe.n_nodes) < 0.5), 0] = rng.choice([0.0, tol, -tol])
+            seg_gid = tracker.segments(rng.uniform(size=fe.n_cells) < keep) * spread + 7
+            for off_axis in (False, True):
+                ok, gids, seg, *maps = _one_rank_surface(seg_gid, gn, fe.n_owned_nodes, x,
+                                                         off_axis, tol)
+                want_gids = np.unique(seg_gid)
+                ex = NodeExchange(general, want_gids)
+                want = np.searchsorted(want_gids, seg_gid).reshape(-1, 2)
+                if off_axis and want.shape[0]:
+                    on = np.abs(x[ex.mine][ex.order][:, 0]) <= tol
+                    want = want[~(on[want[:, 0]] & on[want[:, 1]])]
+                    dropped += int(seg_gid.shape[0] - want.shape[0])
+                assert ok and np.array_equal(gids, want_gids)
+                assert seg.dtype == want.dtype and np.array_equal(seg, want)
+                for got, name in zip(maps, ("mine", "order", "local", "pos")):
+                    assert np.array_equal(got, getattr(ex, name)), name
+                assert np.array_equal(maps[4], ex.mine[ex.order])
     assert dropped > 0
 
 
