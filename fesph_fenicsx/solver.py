@@ -59,9 +59,10 @@ METHODS = ("fe", "sph", "coupled")
 _NO_REACH = np.zeros(0)
 
 
-#: One rank does the particle slide-line step (gather of the surface nodes, pushed-out
-#: segments, candidate pairs, search, in-cell test, correction, write-back) in one compiled
-#: call; tests switch it off to compare with the separate steps.
+#: One rank rebuilds the slide-line surface in one compiled pass and does each particle
+#: slide-line step (gather of the surface nodes, pushed-out segments, candidate pairs,
+#: search, in-cell test, correction, write-back) in one compiled call; tests switch it off
+#: to compare with the separate steps.
 _ONE_CALL_SLIDE = True
 
 
