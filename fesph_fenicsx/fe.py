@@ -213,6 +213,39 @@ def _predict_velocity_kernel(v_old, f, inv_mass, dt_avg, fixed_flat, node_active
     return v
 
 
+@numba.njit(cache=True, error_model="numpy")
+def _lumped_mass_kernel(cells, share, active, n_nodes):  # pragma: no cover
+    """One rank's :meth:`FESolid.update_mass` in one pass and with its bits: each node's
+    mass is the sum of its cells' shares (an inactive cell's as + 0.0) in the order of
+    ``cells.ravel()``, as ``np.bincount`` adds them; a node without an active cell whose
+    sum is round-off (< 1e-12 of the largest) is massless; returns mass, mass > 0 and 1/m
+    (0 where massless)."""
+    mass = np.zeros(n_nodes)
+    count = np.zeros(n_nodes, dtype=np.int64)
+    for c in range(cells.shape[0]):
+        on = 1.0 if active[c] else 0.0
+        for a in range(3):
+            nd = cells[c, a]
+            mass[nd] += share[c, a] * on
+            if active[c]:
+                count[nd] += 1
+    big = 0.0  # NumPy's max(initial=0): NaN if any is NaN
+    for i in range(n_nodes):
+        if np.isnan(mass[i]):
+            big = np.nan
+            break
+        big = max(big, mass[i])
+    tol = 1e-12 * (big if big > 1e-300 else 1e-300)  # Python's max(1e-300, big)
+    node_active = np.empty(n_nodes, dtype=np.bool_)
+    inv = np.empty(n_nodes)
+    for i in range(n_nodes):
+        if count[i] == 0 and mass[i] < tol:
+            mass[i] = 0.0
+        node_active[i] = mass[i] > 0.0
+        inv[i] = 1.0 / mass[i] if node_active[i] else 0.0
+    return mass, node_active, inv
+
+
 def _f64(a) -> Array:
     return np.ascontiguousarray(a, dtype=np.float64)
 
@@ -418,11 +451,21 @@ class FESolid:
         return arr[:, 0].copy()
 
     def nodes_of(self, cells_mask: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:
-        """Collective. Nodes (owned and ghost) touched by a cell in the mask on any rank."""
+        """Collective. Nodes (owned and ghost) touched by a cell in the mask on any rank
+        (one rank: the nodes of the cells, without the nodal sum)."""
+        if self.comm.size == 1:
+            out = np.zeros(self.n_nodes, dtype=bool)
+            out[self.cells[np.asarray(cells_mask, dtype=bool)]] = True
+            return out
         return self.nodal_sum(np.repeat(cells_mask.astype(float)[:, None], 3, axis=1)) > 0.5
 
     def update_mass(self) -> None:
-        """Collective. Lumped nodal mass from the active cells' shares."""
+        """Collective. Lumped nodal mass from the active cells' shares (one rank: in one
+        compiled pass, :func:`_lumped_mass_kernel`, the same bits)."""
+        if self.comm.size == 1 and self.node_share.dtype == np.float64:
+            self.mass, self.node_active, self.inv_mass = _lumped_mass_kernel(
+                self.cells, self.node_share, np.ascontiguousarray(self.active), self.n_nodes)
+            return
         self.mass = self.nodal_sum(self.node_share * self.active[:, None])
         # Round-off left by removing shares is not mass: a node with no active cell is free.
         has_cell = np.bincount(self.cells[self.active].ravel(), minlength=self.n_nodes) > 0
@@ -485,14 +528,18 @@ class FESolid:
         return arr.reshape(-1, 2).copy()
 
     # -- deactivation ---------------------------------------------------------------------
-    def deactivate(self, cells: npt.ArrayLike) -> dict[str, float]:
+    def deactivate(self, cells: npt.ArrayLike, report: bool = True) -> dict[str, float] | None:
         """Take cells out of the FE system (local cells; call :meth:`update_mass` after).
 
         Each node of a cell loses that cell's mass share with its own velocity. Returns
         what left the FE system with the cells: mass (kg), momentum (kg m/s, 2 components),
-        kinetic energy carried by the nodal shares (J) and internal energy (J).
+        kinetic energy carried by the nodal shares (J) and internal energy (J); None with
+        ``report=False`` (a caller that books the cells itself, as a conversion does).
         """
         cells = np.asarray(cells, dtype=np.int64)
+        if not report:
+            self.active[cells] = False
+            return None
         cells = cells[self.active[cells]]
         share = self.node_share[cells]
         vn = self.v[self.cells[cells]]

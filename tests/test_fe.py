@@ -162,6 +162,32 @@ def test_deactivation_removes_mass_and_force(fe):
     assert gmax(comm, (f_before - f_after) - f_cell) <= tol
 
 
+def test_one_rank_mass_and_nodes_equal_the_nodal_sums(fe):
+    """update_mass and nodes_of (compiled / indexed on one rank) equal bit for bit the
+    nodal-sum forms they replace, after random deactivations that leave some nodes with
+    no active cell; deactivate(report=False) takes the same cells out."""
+    rng = np.random.default_rng(53 + fe.comm.rank)
+    fe.node_share = fe.node_share * rng.uniform(0.5, 2.0, fe.node_share.shape)
+    for frac in (0.0, 0.3, 0.8, 1.0):
+        cells = np.flatnonzero(rng.uniform(size=fe.n_cells) < frac)
+        fe.deactivate(cells, report=False)
+        fe.update_mass()
+        mass = fe.nodal_sum(fe.node_share * fe.active[:, None])
+        has_cell = np.bincount(fe.cells[fe.active].ravel(), minlength=fe.n_nodes) > 0
+        mass[~has_cell & (mass < 1e-12 * max(1e-300, mass.max(initial=0)))] = 0.0
+        inv = np.where(mass > 0.0, 1.0 / np.where(mass > 0.0, mass, 1.0), 0.0)
+        assert np.array_equal(fe.mass, mass) and np.array_equal(fe.inv_mass, inv)
+        assert np.array_equal(fe.node_active, mass > 0.0)
+        gone = ~fe.active
+        ref = fe.nodal_sum(np.repeat(gone.astype(float)[:, None], 3, axis=1)) > 0.5
+        assert np.array_equal(fe.nodes_of(gone), ref)
+        assert not fe.active[cells].any()
+    assert not fe.active.any() and not fe.node_active.any() and not fe.mass.any()
+    before = fe.active.copy()
+    assert fe.deactivate(np.zeros(0, dtype=np.int64), report=False) is None
+    assert np.array_equal(fe.active, before)
+
+
 # -- strain rate ---------------------------------------------------------------------------------
 def test_velocity_gradient_exact_for_linear_field(fe, mode):
     """v = a + B x gives D = sym B, W = skew B in every cell, and in axisymmetric mode
