@@ -261,12 +261,13 @@ class ParticleSet:
         k = x.shape[0]  # the number of new particles is set by the positions
         values: dict[str, np.ndarray] = {}
         given = dict(m=m, rho=rho, rho0=rho0, x=x, v=v, h=h, h0=h0, mat=mat, body=body,
-                     sdev=np.zeros((k, 3, 3)) if sdev is None else sdev, p=p, q=q, e=e,
+                     sdev=0.0 if sdev is None else sdev, p=p, q=q, e=e,
                      eps_p=eps_p, c=c, source=source)
         for name, val in given.items():
             shape, dtype, _ = _FIELDS[name]
             arr = np.asarray(val, dtype=dtype)
-            if arr.shape == (k, *shape):  # most callers pass whole arrays
+            # whole arrays (most callers), or one value for all (the copy broadcasts it)
+            if arr.shape == (k, *shape) or (arr.ndim == 0 and k):
                 values[name] = arr
                 continue
             try:
@@ -274,23 +275,36 @@ class ParticleSet:
             except ValueError as err:
                 raise ValueError(f"ParticleSet.append: field {name!r} has shape "
                                  f"{np.shape(val)}, expected {(k, *shape)}") from err
-        for name in ("m", "rho", "rho0", "h", "h0"):
-            val = values[name]
-            if not (val > 0.0).all() or not np.isfinite(val).all():
-                i = int(np.flatnonzero(~(np.isfinite(val) & (val > 0.0)))[0])
-                raise ValueError(f"ParticleSet.append: field {name!r} must be finite and > 0, "
-                                 f"got {values[name][i]!r} for new particle {i}")
-        for name in ("x", "v", "sdev", "p", "q", "e", "eps_p", "c"):
-            if not np.isfinite(values[name]).all():
-                raise ValueError(f"ParticleSet.append: field {name!r} must be finite")
-        values["id"] = np.arange(self.next_id, self.next_id + k, dtype=np.int64)
-        self.reserve(self.n + k)
-        sl = slice(self.n, self.n + k)
-        for name, val in values.items():
-            self._buf[name][sl] = val
-        self.n += k
+        n0, n1 = self.n, self.n + k
+        sl = slice(n0, n1)
+        checked = False
+        if HAVE_NUMBA and 0 < k and n1 <= self.capacity:
+            # Copy into the free rows first and check the copies in one compiled pass (the
+            # rows count only once n moves on); the checks below name what is wrong.
+            buf = self._buf
+            for name, val in values.items():
+                buf[name][sl] = val
+            checked = _new_rows_ok(buf["m"], buf["rho"], buf["rho0"], buf["h"], buf["h0"],
+                                   buf["x"], buf["v"], buf["sdev"], buf["p"], buf["q"],
+                                   buf["e"], buf["eps_p"], buf["c"], n0, n1)
+        if not checked:
+            for name in ("m", "rho", "rho0", "h", "h0"):
+                val = values[name]
+                if not (val > 0.0).all() or not np.isfinite(val).all():
+                    val = np.broadcast_to(val, (k,))
+                    i = int(np.flatnonzero(~(np.isfinite(val) & (val > 0.0)))[0])
+                    raise ValueError(f"ParticleSet.append: field {name!r} must be finite and "
+                                     f"> 0, got {val[i]!r} for new particle {i}")
+            for name in ("x", "v", "sdev", "p", "q", "e", "eps_p", "c"):
+                if not np.isfinite(values[name]).all():
+                    raise ValueError(f"ParticleSet.append: field {name!r} must be finite")
+            self.reserve(n1)
+            for name, val in values.items():
+                self._buf[name][sl] = val
+        self._buf["id"][sl] = np.arange(self.next_id, self.next_id + k, dtype=np.int64)
+        self.n = n1
         self.next_id += k
-        return np.arange(sl.start, sl.stop, dtype=np.int64)
+        return np.arange(n0, n1, dtype=np.int64)
 
     def remove(self, idx: npt.ArrayLike) -> None:
         """Delete particles ``idx`` (order of the others is kept)."""
@@ -587,6 +601,36 @@ class NeighbourSearch:
         return True
 
     def _extend(self, mode, x_real, h_real, x_ghost, h_ghost, ghost_ids, real_ids) -> bool:
+        """Follow a conversion without a rebuild (see :meth:`_extend_steps`): with Numba in
+        one compiled call (:func:`_extend_list_loop`, the same lists and reference arrays)
+        that hands back only the new state (each NumPy call of the steps costs 1-3 µs, and
+        there are some 60). Returns False (rebuild instead) when the extension does not
+        apply; the state is then as it was."""
+        if not (_ONE_CALL_EXTEND and HAVE_NUMBA):
+            return self._extend_steps(mode, x_real, h_real, x_ghost, h_ghost, ghost_ids,
+                                      real_ids)
+        if (self._key is None or self._key[0] != mode or real_ids is None
+                or self._real_ids is None or ghost_ids is None or self._ghost_ids is None):
+            return False
+        out = _extend_list_loop(
+            np.ascontiguousarray(x_real, dtype=np.float64),
+            np.ascontiguousarray(h_real, dtype=np.float64),
+            np.ascontiguousarray(x_ghost, dtype=np.float64),
+            np.ascontiguousarray(h_ghost, dtype=np.float64),
+            np.ascontiguousarray(real_ids, dtype=np.int64), self._real_ids,
+            np.ascontiguousarray(ghost_ids, dtype=np.int64), self._ghost_ids,
+            self.mirror_real, np.ascontiguousarray(self.mirror_ghost, dtype=np.int64),
+            self.pairs_i, self.pairs_j, self._x_real0, self._x_ghost0, self._reach_real,
+            self._reach_ghost, self.support, self._margin, self.radius,
+            mode == "axisymmetric", self._rank, self._size)
+        if not out[0]:
+            return False
+        (_, self.mirror_real, self.mirror_ghost, self._x_real0, self._reach_real,
+         self._x_ghost0, self._reach_ghost, self.pairs_i, self.pairs_j) = out
+        return True
+
+    def _extend_steps(self, mode, x_real, h_real, x_ghost, h_ghost, ghost_ids, real_ids
+                      ) -> bool:
         """Follow a conversion without a rebuild: particles appended after the ones of the
         list (same ids in front), ghosts that left (their pairs go) and ghosts that came.
         Mirrors are kept and made for the new points with r < R; old pairs are re-indexed
@@ -944,6 +988,9 @@ def _pair_sums_numpy(i: IntArray, j: IntArray, n: int, dx: Array, hij: Array, ka
 
 
 _NO_MASK = np.zeros(0, dtype=np.bool_)
+#: NeighbourSearch._extend in one compiled call (tests switch it off to compare it with the
+#: steps it replaces).
+_ONE_CALL_EXTEND = True
 _NO_IDS = np.zeros(0, dtype=np.int64)  # no ghosts: the list still follows appends
 _NO_MRING = np.zeros(0)  # no ghosts: no reactions to weigh
 #: compute_rates does steps 2-4 in one compiled call where it can (tests switch it off to
@@ -1518,6 +1565,181 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
                                                     cond_tol, corrected)
         return D, Wsp, L, drho, dv, de, ev, bad, _ghost_force_loop(Fr, first, ng,
                                                                     mirror_ghost), n_active
+
+    @_nb.njit(cache=True)
+    def _max_nan(a, start, out):  # pragma: no cover
+        """max(out, a[start:]) with NumPy's NaN propagation."""
+        for i in range(start, a.shape[0]):
+            if np.isnan(a[i]):
+                return np.nan
+            if a[i] > out:
+                out = a[i]
+        return out
+
+    @_nb.njit(cache=True)
+    def _extend_list_loop(x_real, h_real, x_ghost, h_ghost, real_ids, real_ids0, new_g, old_g,
+                          mr0, mg0, pairs_i, pairs_j, x_real0, x_ghost0, reach_real0,
+                          reach_ghost0, support, margin, radius, axi, rank,
+                          size):  # pragma: no cover
+        """NeighbourSearch._extend_steps in one pass, with its tests in its order and the
+        same kernels for the pairs: (ok, mirror_real, mirror_ghost, x_real0, reach_real,
+        x_ghost0, reach_ghost, pairs_i, pairs_j), the new state if ok; the state is the
+        caller's and is not touched."""
+        e_i = np.zeros(0, dtype=np.int64)
+        e_x = np.zeros((0, 2))
+        e_f = np.zeros(0)
+        fail = (False, e_i, e_i, e_x, e_f, e_x, e_f, e_i, e_i)
+        n0, ng0 = x_real0.shape[0], x_ghost0.shape[0]
+        n, ng = x_real.shape[0], x_ghost.shape[0]
+        if n < n0 or n0 == 0 or real_ids.shape[0] < n0 or real_ids0.shape[0] != n0:
+            return fail
+        for i in range(n0):
+            if real_ids[i] != real_ids0[i]:
+                return fail
+        for i in range(1, old_g.shape[0]):
+            if not old_g[i] > old_g[i - 1]:
+                return fail  # the maps below need ids in increasing order
+        for i in range(1, ng):
+            if not new_g[i] > new_g[i - 1]:
+                return fail
+        if n - n0 + ng > 0:  # a new point that reaches past the list's radius: rebuild
+            hmax = _max_nan(h_ghost, 0, _max_nan(h_real, n0, -np.inf))
+            if support * hmax + margin > radius:
+                return fail
+        # ghost maps: old position -> new position (-1: it left); the ghosts that came
+        gmap = np.full(old_g.shape[0], -1, dtype=np.int64)
+        came = np.ones(ng, dtype=np.bool_)
+        q = 0
+        for o in range(old_g.shape[0]):
+            while q < ng and new_g[q] < old_g[o]:
+                q += 1
+            if q < ng and new_g[q] == old_g[o]:
+                gmap[o] = q
+                came[q] = False
+        # mirrors: the old ones (of ghosts that stayed) and the new points near the axis
+        nmr0 = mr0.shape[0]
+        if axi:
+            k = 0
+            for i in range(n0, n):
+                if x_real[i, 0] < radius:
+                    k += 1
+            mr = np.empty(nmr0 + k, dtype=np.int64)
+            mr[:nmr0] = mr0
+            k = nmr0
+            for i in range(n0, n):
+                if x_real[i, 0] < radius:
+                    mr[k] = i
+                    k += 1
+            is_mg = np.zeros(ng, dtype=np.bool_)
+            for a in range(mg0.shape[0]):
+                if gmap[mg0[a]] >= 0:
+                    is_mg[gmap[mg0[a]]] = True
+            for g in range(ng):
+                if came[g] and x_ghost[g, 0] < radius:
+                    is_mg[g] = True
+            mg = np.flatnonzero(is_mg).astype(np.int64)
+        else:
+            mr = mr0.copy()
+            mg = e_i
+        nmr, nmg = mr.shape[0], mg.shape[0]
+        ne = n + nmr + ng + nmg
+        xe = np.empty((ne, 2))
+        xe[:n] = x_real
+        for a in range(nmr):
+            xe[n + a, 0], xe[n + a, 1] = -1.0 * x_real[mr[a], 0], x_real[mr[a], 1]
+        xe[n + nmr:n + nmr + ng] = x_ghost
+        for a in range(nmg):
+            b = n + nmr + ng + a
+            xe[b, 0], xe[b, 1] = -1.0 * x_ghost[mg[a], 0], x_ghost[mg[a], 1]
+        for b in range(ne):
+            if not (np.isfinite(xe[b, 0]) and np.isfinite(xe[b, 1])):
+                return fail  # the rebuild reports it
+        # reference positions and reaches: the old points keep theirs
+        x0g = x_ghost.copy()
+        reach_g = np.empty(ng)
+        for g in range(ng):
+            reach_g[g] = support * h_ghost[g] + margin
+        for o in range(old_g.shape[0]):
+            if gmap[o] >= 0:
+                x0g[gmap[o], 0], x0g[gmap[o], 1] = x_ghost0[o, 0], x_ghost0[o, 1]
+                reach_g[gmap[o]] = reach_ghost0[o]
+        reach_r = np.empty(n)
+        reach_r[:n0] = reach_real0
+        for i in range(n0, n):
+            reach_r[i] = support * h_real[i] + margin
+        reach = np.empty(ne)
+        reach[:n] = reach_r
+        for a in range(nmr):
+            reach[n + a] = reach_r[mr[a]]
+        reach[n + nmr:n + nmr + ng] = reach_g
+        for a in range(nmg):
+            reach[n + nmr + ng + a] = reach_g[mg[a]]
+        side = 0.5 * _max_nan(reach, 0, 0.0)  # _grid_side
+        # _grid_fits: a sparse cloud takes the tree at the rebuild
+        if not side > 0.0:
+            return fail
+        lo0, lo1, hi0, hi1 = xe[0, 0], xe[0, 1], xe[0, 0], xe[0, 1]
+        for b in range(ne):
+            lo0, hi0 = min(lo0, xe[b, 0]), max(hi0, xe[b, 0])
+            lo1, hi1 = min(lo1, xe[b, 1]), max(hi1, xe[b, 1])
+        limit = 32 * ne + 256
+        if ((hi0 - lo0) / side + 1.0) * ((hi1 - lo1) / side + 1.0) > 2.0 * limit:
+            return fail
+        gx, gy = _grid_shape(xe, side)[:2]
+        if gx * gy > limit:
+            return fail
+        # The old points' largest displacement now: a pair with a new point, left out now,
+        # can close in by its new point's move since now plus the old point's; the new
+        # pairs are taken d_now wider.
+        d2r = 0.0
+        for i in range(n0):
+            dx, dy = x_real[i, 0] - x_real0[i, 0], x_real[i, 1] - x_real0[i, 1]
+            d2r = max(d2r, dx * dx + dy * dy)
+        d2g = 0.0
+        for o in range(old_g.shape[0]):
+            g = gmap[o]
+            if g >= 0:
+                dx, dy = x_ghost[g, 0] - x_ghost0[o, 0], x_ghost[g, 1] - x_ghost0[o, 1]
+                d2g = max(d2g, dx * dx + dy * dy)
+        d_now = np.sqrt(max(d2r, d2g))
+        mg_pos = np.full(ng, -1, dtype=np.int64)
+        for a in range(nmg):
+            mg_pos[mg[a]] = a
+        ti, tj = _translate_pairs_loop(pairs_i, pairs_j, n0, nmr0, ng0, mg0, n, nmr, ng,
+                                       gmap, mg_pos)
+        x_real0_new = np.empty((n, 2))
+        x_real0_new[:n0] = x_real0
+        x_real0_new[n0:] = x_real[n0:]
+        new_e = np.zeros(ne, dtype=np.bool_)
+        new_e[n0:n] = True
+        for a in range(nmr):
+            new_e[n + a] = mr[a] >= n0
+        for g in range(ng):
+            new_e[n + nmr + g] = came[g]
+        for a in range(nmg):
+            new_e[n + nmr + ng + a] = came[mg[a]]
+        ni, nj = _grid_pairs_loop(xe, reach, n, side, new_e, d_now, rank, size)
+        pi, pj = _merge_pairs_loop(ti, tj, ni, nj)
+        return (True, mr, mg, x_real0_new, reach_r, x0g, reach_g, pi, pj)
+
+    @_nb.njit(cache=True)
+    def _new_rows_ok(m, rho, rho0, h, h0, x, v, sdev, p, q, e, eps_p, c, lo,
+                     hi):  # pragma: no cover
+        """Whether rows lo..hi − 1 of the particle buffers hold a valid append: m, ρ, ρ₀, h,
+        h₀ finite and > 0, the rest finite. ParticleSet.append's checks in one pass (the
+        arrays one by one: a tuple of arrays makes Numba's dispatch ~100 µs slower)."""
+        for i in range(lo, hi):
+            for val in (m[i], rho[i], rho0[i], h[i], h0[i]):
+                if not (val > 0.0 and val < np.inf):
+                    return False
+            for val in (x[i, 0], x[i, 1], v[i, 0], v[i, 1], p[i], q[i], e[i], eps_p[i], c[i]):
+                if not np.isfinite(val):
+                    return False
+            for r in range(3):
+                for t in range(3):
+                    if not np.isfinite(sdev[i, r, t]):
+                        return False
+        return True
 
     HAVE_NUMBA = True
 except ImportError:  # pragma: no cover

@@ -446,6 +446,61 @@ def test_neighbour_list_follows_appended_particles_and_changing_ghosts(mode):
     assert kept.n_extends >= changes // 2 and kept.n_builds < changes
 
 
+def _search_state(ns: sph.NeighbourSearch) -> dict:
+    return {name: np.array(getattr(ns, name)) for name in (
+        "pairs_i", "pairs_j", "mirror_real", "mirror_ghost", "_x_real0", "_x_ghost0",
+        "_reach_real", "_reach_ghost")} | {"counts": np.array([ns.n_builds, ns.n_extends])}
+
+
+def test_one_call_extension_equals_the_steps(mode, monkeypatch):
+    """NeighbourSearch._extend in one compiled call leaves the same state (pairs, mirrors,
+    reference positions and reaches, build and extension counts) as the NumPy steps it
+    replaces, through appends, ghosts that leave and come, appends whose h reaches past
+    the list (rebuild), unsorted ghost ids and a far outlier (no grid: rebuild)."""
+    rng = np.random.default_rng(29)
+    ps = make_block(mode, nx=9, ny=7, seed=4, random_state=True)
+    pool = make_block(mode, nx=9, ny=4, seed=5, random_state=True)
+    pool.x = pool.x + np.array([0.0, 7 * DX])
+    pool_ids = np.arange(pool.n) * 5 + 1
+    on = rng.uniform(size=pool.n) < 0.6
+    searches = {True: sph.NeighbourSearch(support=2.0, skin=0.2),
+                False: sph.NeighbourSearch(support=2.0, skin=0.2)}
+    outcomes = set()
+    for step in range(36):
+        ids = pool_ids
+        if step and step % 3 == 0:
+            k = int(rng.integers(1, 4))
+            src = rng.choice(pool.n, k, replace=False)
+            append_from(ps, pool, src, rng.normal(0.0, 0.05 * DX, (k, 2)))
+            on[src] = False
+            on ^= rng.uniform(size=pool.n) < 0.1
+            if step == 12:
+                ps.h[-1] *= 2.0  # reaches past the list's radius
+            if step == 18:
+                ids = pool_ids[::-1].copy()  # ghost ids not increasing
+            if step == 24:
+                ps.x[-1] = ps.x[-1] + 1e3 * DX  # a far outlier: no grid
+            if step == 27:
+                ps.x[-1] = ps.x[-2]
+        g = np.flatnonzero(on)
+        xg, hg = np.ascontiguousarray(pool.x[g]), np.ascontiguousarray(pool.h[g])
+        states = []
+        for one_call, ns in searches.items():
+            monkeypatch.setattr(sph, "_ONE_CALL_EXTEND", one_call)
+            before = (ns.n_builds, ns.n_extends)
+            ns.update(ps.x, ps.h, mode, xg, hg, ids[g], ps.id)
+            outcomes.add((ns.n_builds - before[0], ns.n_extends - before[1]))
+            states.append(_search_state(ns))
+        for name, val in states[0].items():
+            assert np.array_equal(val, states[1][name]), (step, name)
+            assert val.dtype == states[1][name].dtype, (step, name)
+        ps.x = np.abs(ps.x + rng.normal(0.0, 0.005 * DX, ps.x.shape))
+        # the ghosts move more: their displacement sets how much wider new pairs are taken
+        pool.x = np.abs(pool.x + rng.normal(0.0, 0.02 * DX, pool.x.shape))
+    assert {(0, 1), (1, 0)} <= outcomes  # both extensions and rebuilds were compared
+    assert searches[True].n_extends >= 5
+
+
 def test_extended_list_keeps_a_pair_that_closes_in_after_the_extension():
     """The reuse test after an extension must bound how far an old point moved since the
     extension (≤ d_max now + d_max then), not just 3 d_max now: point a moves out and back
@@ -705,6 +760,57 @@ def test_append_rejects_bad_values(field, value):
     kw[field] = value
     with pytest.raises(ValueError, match=field):
         sph.ParticleSet().append(**kw)
+
+
+@pytest.mark.parametrize("field,value", [("h0", 0.0), ("h", -1.0), ("m", np.inf),
+                                         ("rho", np.nan), ("rho0", -1.0), ("x", np.nan),
+                                         ("v", np.inf), ("sdev", np.nan), ("p", np.inf),
+                                         ("q", np.nan), ("e", -np.inf), ("eps_p", np.nan),
+                                         ("c", np.nan)])
+def test_append_into_free_rows_rejects_bad_values_and_keeps_the_set(field, value):
+    """An append that fits the capacity is copied first and checked in one compiled pass:
+    a bad value (in any row) still raises the ValueError naming the field, and the set is
+    as it was (n, next id, data)."""
+    ps = sph.ParticleSet()
+    ps.reserve(64)
+    ps.append(m=1.0, rho=RHO0, rho0=RHO0, x=[[0.1, 0.1]], v=[[0.0, 0.0]], h=0.1, h0=0.1)
+    before = {name: getattr(ps, name).copy() for name in sph._FIELDS}
+    k = 3
+    kw = dict(m=np.ones(k), rho=np.full(k, RHO0), rho0=RHO0, x=np.full((k, 2), 0.2),
+              v=np.zeros((k, 2)), h=0.1, h0=np.full(k, 0.1), sdev=np.zeros((k, 3, 3)),
+              p=np.zeros(k), q=0.0, e=np.zeros(k), eps_p=0.0, c=np.zeros(k))
+    bad = np.array(np.broadcast_to(kw[field], np.shape(np.asarray(kw[field]))), dtype=float)
+    bad.reshape(-1)[-1] = value  # the last row (or the one value for all)
+    kw[field] = bad
+    with pytest.raises(ValueError, match=repr(field)):
+        ps.append(**kw)
+    assert (ps.n, ps.next_id, ps.capacity) == (1, 1, 64)
+    for name, val in before.items():
+        assert np.array_equal(getattr(ps, name), val), name
+
+
+def test_append_compiled_check_stores_what_the_numpy_checks_store(monkeypatch):
+    """The copy-then-check append (compiled check, scalars broadcast by the copy) leaves
+    the same buffers as the NumPy checks followed by the copy of broadcast arrays."""
+    rng = np.random.default_rng(21)
+    sets = []
+    for compiled in (True, False):
+        monkeypatch.setattr(sph, "HAVE_NUMBA", compiled)
+        ps = sph.ParticleSet()
+        ps.reserve(40)
+        for k in (1, 3, 7, 2):
+            ps.append(m=rng.uniform(1, 2, k), rho=RHO0, rho0=np.full(k, RHO0),
+                      x=rng.uniform(0, 1, (k, 2)), v=rng.normal(size=(k, 2)), h=0.1,
+                      h0=rng.uniform(0.1, 0.2, k), mat=1, body=np.arange(k),
+                      sdev=rng.normal(size=(k, 3, 3)) if k % 2 else None, p=2.5,
+                      e=rng.uniform(size=k), source=np.arange(k) + 5)
+        sets.append(ps)
+        rng = np.random.default_rng(21)
+    a, b = sets
+    assert a.n == b.n == 13 and a.capacity == b.capacity
+    for name in sph._FIELDS:
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+        assert getattr(a, name).dtype == getattr(b, name).dtype
 
 
 @pytest.mark.parametrize("field,value", [("momentum_form", "bogus"), ("alpha", -1.0),
