@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 import numpy.typing as npt
 from scipy.spatial import cKDTree
@@ -31,8 +32,33 @@ def cell_particle_data(fe, cells: npt.ArrayLike, h_factor: float = H_FACTOR) -> 
     nodes). The kinetic energy lost by that averaging, Σ_a ½ m_a |v_a|² − ½ m |v̄|² ≥ 0, is
     booked into the particle's specific internal energy (§4). h₀ = h_factor·√(A₀) at the
     reference density, h from eq. (2).
+
+    The gathers and sums are one compiled pass (:func:`_cell_particle_kernel`, the bits of
+    :func:`_cell_particle_data_numpy`); cells outside 0..n_cells − 1 (or fields of other
+    types) go the NumPy way, with its errors.
     """
     cells = np.asarray(cells, dtype=np.int64)
+    st, par = fe.state, fe.par
+    if not (cells.ndim == 1 and (cells.size == 0 or (cells.min() >= 0
+                                                     and cells.max() < fe.n_cells))
+            and all(isinstance(a, np.ndarray) and a.dtype == np.float64
+                    for a in (fe.node_share, fe.v, fe.x, fe.area0, st.rho, par.rho0, st.sdev,
+                              st.p, st.e, st.eps_p))):
+        return _cell_particle_data_numpy(fe, cells, h_factor)
+    m, rho, rho0, x, v, h0, sdev, p, e, eps_p, mat, body, source = _cell_particle_kernel(
+        cells, fe.cells, fe.node_share, fe.v, fe.x, fe.area0, float(h_factor), st.rho,
+        par.rho0, st.sdev, st.p, st.e, st.eps_p, fe.material_index, fe.body, fe.input_cell)
+    # h in NumPy's power (LLVM's differs in the last bit for some values)
+    h = smoothing_length(h0, rho0, rho, fe.scene.mode)
+    return {"m": m, "rho": rho, "rho0": rho0, "x": x, "v": v, "h": h, "h0": h0, "mat": mat,
+            "body": body, "sdev": sdev, "p": p, "q": np.zeros(cells.size), "e": e,
+            "eps_p": eps_p, "source": source}
+
+
+def _cell_particle_data_numpy(fe, cells: npt.NDArray[np.int64],
+                              h_factor: float = H_FACTOR) -> dict:
+    """:func:`cell_particle_data` in NumPy: the reference of the compiled pass (and the path
+    for arguments it does not take)."""
     nodes = fe.cells[cells]
     share = fe.node_share[cells]
     vn = fe.v[nodes]
@@ -48,6 +74,64 @@ def cell_particle_data(fe, cells: npt.ArrayLike, h_factor: float = H_FACTOR) -> 
             "sdev": st.sdev[cells].copy(), "p": st.p[cells].copy(), "q": np.zeros(cells.size),
             "e": st.e[cells] + lost / mass, "eps_p": st.eps_p[cells].copy(),
             "source": fe.input_cell[cells]}
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _cell_particle_kernel(cells, nodes, share, v, x, area0, h_factor, rho, rho0, sdev, p, e,
+                          eps_p, mat, body, source):  # pragma: no cover
+    """The gathers and sums of :func:`cell_particle_data` for valid cells, in one pass and in
+    NumPy's order of operations: a sum over a cell's three nodes is (a₀ + a₁) + a₂ (as
+    ``sum(axis=1)`` adds them), the mean is that sum / 3 (all but h, see the caller)."""
+    k = cells.shape[0]
+    m_o, rho_o, rho0_o = np.empty(k), np.empty(k), np.empty(k)
+    x_o, v_o = np.empty((k, 2)), np.empty((k, 2))
+    h0_o, p_o, e_o, eps_o = np.empty(k), np.empty(k), np.empty(k), np.empty(k)
+    sdev_o = np.empty((k, 3, 3))
+    mat_o = np.empty(k, dtype=mat.dtype)
+    body_o = np.empty(k, dtype=body.dtype)
+    src_o = np.empty(k, dtype=source.dtype)
+    for i in range(k):
+        c = cells[i]
+        a, b, d = nodes[c, 0], nodes[c, 1], nodes[c, 2]
+        sa, sb, sd = share[c, 0], share[c, 1], share[c, 2]
+        mass = (sa + sb) + sd
+        mx = (sa * v[a, 0] + sb * v[b, 0]) + sd * v[d, 0]
+        my = (sa * v[a, 1] + sb * v[b, 1]) + sd * v[d, 1]
+        ke2 = ((sa * (v[a, 0] * v[a, 0] + v[a, 1] * v[a, 1])
+                + sb * (v[b, 0] * v[b, 0] + v[b, 1] * v[b, 1]))
+               + sd * (v[d, 0] * v[d, 0] + v[d, 1] * v[d, 1]))
+        lost = 0.5 * ke2 - 0.5 * (mx * mx + my * my) / mass
+        m_o[i] = mass
+        v_o[i, 0], v_o[i, 1] = mx / mass, my / mass
+        for j in range(2):
+            x_o[i, j] = ((x[a, j] + x[b, j]) + x[d, j]) / 3.0
+        rho_o[i], rho0_o[i] = rho[c], rho0[c]
+        h0_o[i] = h_factor * np.sqrt(area0[c])
+        for r in range(3):
+            for t in range(3):
+                sdev_o[i, r, t] = sdev[c, r, t]
+        p_o[i] = p[c]
+        e_o[i] = e[c] + lost / mass
+        eps_o[i] = eps_p[c]
+        mat_o[i], body_o[i], src_o[i] = mat[c], body[c], source[c]
+    return m_o, rho_o, rho0_o, x_o, v_o, h0_o, sdev_o, p_o, e_o, eps_o, mat_o, body_o, src_o
+
+
+@numba.njit(cache=True)
+def conversion_candidates(active, eps_p, conversion_strain):  # pragma: no cover
+    """The active cells at or past their conversion strain, ascending: the compiled
+    ``np.flatnonzero(active & (eps_p >= conversion_strain))`` (a NaN strain is not)."""
+    k = 0
+    for c in range(active.shape[0]):
+        if active[c] and eps_p[c] >= conversion_strain[c]:
+            k += 1
+    out = np.empty(k, dtype=np.int64)
+    k = 0
+    for c in range(active.shape[0]):
+        if active[c] and eps_p[c] >= conversion_strain[c]:
+            out[k] = c
+            k += 1
+    return out
 
 
 def lattice_particle_data(fe, body: int, counts: tuple[int, int], h_factor: float = H_FACTOR
@@ -144,8 +228,13 @@ def allgather_particle_data(comm, data: dict) -> dict:
     the order in which the slide lines correct them one after the other, does not depend on
     the partition."""
     if comm.size == 1:
-        order = np.argsort(data["source"], kind="stable") if "source" in data else None
-        if order is None or np.all(order[1:] > order[:-1]):
+        if "source" not in data:
+            return data
+        src = np.asarray(data["source"])
+        if src.ndim == 1 and bool((src[1:] > src[:-1]).all()):
+            return data  # already in order (a conversion hands its cells sorted so)
+        order = np.argsort(data["source"], kind="stable")
+        if np.all(order[1:] > order[:-1]):
             return data
         return {key: val[order] if np.ndim(val) else val for key, val in data.items()}
     parts = comm.allgather(data)

@@ -21,6 +21,7 @@ from .conversion import (
     H_FACTOR,
     allgather_particle_data,
     cell_particle_data,
+    conversion_candidates,
     lattice_particle_data,
 )
 from .fe import FESolid
@@ -688,16 +689,20 @@ class Simulation:
         momentum of its node shares. The averaging loss goes into the particle's e."""
         fe, s = self.fe, self.settings
         with self.timers("conversion"):
-            cand = fe.active & (fe.state.eps_p >= fe.par.conversion_strain)
-            if not self._any_rank(cand.any()):
-                return
-            cells = np.flatnonzero(cand)
-            if not s.convert_anywhere:
-                cells = cells[self._on_sliding_surface(cells)]
+            cells = conversion_candidates(fe.active, fe.state.eps_p, fe.par.conversion_strain)
             if not self._any_rank(cells.size > 0):
                 return
+            if not s.convert_anywhere:
+                cells = cells[self._on_sliding_surface(cells)]
+                if not self._any_rank(cells.size > 0):
+                    return
+            # In input-mesh order, the particles' order (allgather_particle_data then has
+            # nothing to sort on one rank); the order changes nothing else here.
+            src = fe.input_cell[cells]
+            if cells.size > 1 and not (src[1:] > src[:-1]).all():
+                cells = cells[np.argsort(src, kind="stable")]
             data = cell_particle_data(fe, cells, s.h_factor)  # books the averaging loss
-            fe.deactivate(cells)
+            fe.deactivate(cells, report=False)
             self._converted[cells] = True
             self._converted_nodes = fe.nodes_of(self._converted)
             data = allgather_particle_data(self.comm, data)
@@ -708,7 +713,7 @@ class Simulation:
                 node = int(np.flatnonzero(fe.mass < 0)[0])
                 self._pending_error = (f"conversion left node {int(fe.global_node[node])} "
                                        f"with negative mass {fe.mass[node]:.3g} kg")
-            self._fe_on = self.comm.allreduce(int(fe.active.any())) > 0
+            self._fe_on = self._any_rank(fe.active.any())
             self._segments = None  # the FE surface moved inward
             self.conversions += 1
 

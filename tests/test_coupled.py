@@ -11,7 +11,14 @@ import pytest
 from mpi4py import MPI
 
 from fesph_fenicsx.cases import TAYLOR_L0, taylor_scene
-from fesph_fenicsx.conversion import sliding_surface_cells
+from fesph_fenicsx.conversion import (
+    _cell_particle_data_numpy,
+    allgather_particle_data,
+    cell_particle_data,
+    conversion_candidates,
+    sliding_surface_cells,
+)
+from fesph_fenicsx.fe import FESolid
 from fesph_fenicsx.materials import TAYLOR_STEEL
 from fesph_fenicsx.measures import gather_boundary_edges, taylor_measures
 from fesph_fenicsx.scene import RigidWall
@@ -102,6 +109,64 @@ def test_conversion_conserves_mass_momentum_energy(make_scene, mode):
     assert ke0 - ke1 > 1e-3 * ke0  # the averaging loss is real, not round-off ...
     assert abs((ke0 - ke1) - (ie1 - ie0)) <= 64 * EPS * (ke0 + ie0)  # ... and booked as IE
     assert abs(sim.total_energy() - total0) <= 64 * EPS * total0
+
+
+@pytest.mark.parametrize("mode", ["plane_strain", "axisymmetric"])
+def test_cell_particle_kernel_matches_numpy(make_scene, mode):
+    """cell_particle_data (one compiled pass) gives bit for bit, dtype for dtype, what its
+    NumPy reference gives, for no cell, one, two, a shuffled third and all cells of a moved
+    mesh with random velocities and state; cells out of range still raise IndexError."""
+    fe = FESolid(make_scene(mode, n=N_QUADS, extent=EXTENT), [TAYLOR_STEEL])
+    rng = np.random.default_rng(41 + fe.comm.rank)
+    fe.x = fe.x * (1.0 + 0.03 * rng.uniform(size=fe.x.shape))
+    fe.v = rng.normal(0.0, 100.0, fe.x.shape)
+    fe.node_share = fe.node_share * rng.uniform(0.5, 2.0, fe.node_share.shape)
+    st = fe.state
+    st.rho[:] = fe.par.rho0 * rng.uniform(0.9, 1.2, fe.n_cells)
+    st.sdev[:] = rng.normal(0.0, 1e8, st.sdev.shape)
+    st.p[:] = rng.normal(0.0, 1e9, fe.n_cells)
+    st.e[:] = rng.uniform(0.0, 1e5, fe.n_cells)
+    st.eps_p[:] = rng.uniform(0.0, 1.0, fe.n_cells)
+    picks = [np.zeros(0, dtype=np.int64), np.array([fe.n_cells - 1]), np.array([3, 1]),
+             rng.permutation(fe.n_cells)[: fe.n_cells // 3], np.arange(fe.n_cells)]
+    for cells in picks:
+        got = cell_particle_data(fe, cells)
+        ref = _cell_particle_data_numpy(fe, cells)
+        assert got.keys() == ref.keys()
+        for key, val in ref.items():
+            assert got[key].dtype == val.dtype and np.array_equal(got[key], val), key
+    assert not np.array_equal(cell_particle_data(fe, picks[-1])["e"], st.e)  # lost > 0
+    with pytest.raises(IndexError):
+        cell_particle_data(fe, np.array([fe.n_cells]))
+
+
+def test_conversion_candidates_match_numpy():
+    """The compiled candidate search is np.flatnonzero(active & (ε̄ᵖ ≥ strain)), NaN strain
+    excluded, ties included."""
+    rng = np.random.default_rng(43)
+    active = rng.uniform(size=500) < 0.7
+    eps_p = rng.uniform(0.0, 1.0, 500)
+    strain = np.where(rng.uniform(size=500) < 0.5, 0.5, np.inf)
+    eps_p[::17] = np.nan
+    eps_p[5::23] = 0.5
+    got = conversion_candidates(active, eps_p, strain)
+    with np.errstate(invalid="ignore"):
+        ref = np.flatnonzero(active & (eps_p >= strain))
+    assert got.dtype == np.int64 and np.array_equal(got, ref) and ref.size > 10
+    assert conversion_candidates(active[:0], eps_p[:0], strain[:0]).size == 0
+
+
+def test_allgather_particle_data_orders_by_source_on_one_rank():
+    """One rank: data already in source order come back as they are (the same arrays),
+    other orders sorted by source, stably."""
+    comm = MPI.COMM_SELF
+    data = {"m": np.array([1.0, 2.0, 3.0]), "source": np.array([4, 9, 11]), "mat": 0}
+    assert allgather_particle_data(comm, data) is data
+    data = {"m": np.array([1.0, 2.0, 3.0, 4.0]), "source": np.array([9, 4, 11, 4]),
+            "mat": 0}
+    out = allgather_particle_data(comm, data)
+    assert np.array_equal(out["source"], [4, 4, 9, 11])
+    assert np.array_equal(out["m"], [2.0, 4.0, 1.0, 3.0]) and out["mat"] == 0
 
 
 # -- 2. the sliding-surface condition ---------------------------------------------------------
