@@ -938,17 +938,36 @@ def _near_sorted(pts, order, xs, qx, qy, dist):  # pragma: no cover
 
 
 @numba.njit(cache=True)
+def _near_scan(pts, qx, qy, dist):  # pragma: no cover
+    """:func:`_near_sorted` without the sort: the points with qx − dist ≤ x ≤ qx + dist
+    (the range the sorted search scans) and closer than ``dist``, by a scan over all."""
+    d2 = dist * dist
+    lo, hi = qx - dist, qx + dist
+    for p in range(pts.shape[0]):
+        if lo <= pts[p, 0] <= hi:
+            dx, dy = pts[p, 0] - qx, pts[p, 1] - qy
+            if dx * dx + dy * dy < d2:
+                return True
+    return False
+
+
+@numba.njit(cache=True)
 def sliding_surface_candidates(cand, cells, x, flagged, wall_p, wall_n, wall_tol, px,
-                               dist):  # pragma: no cover
+                               dist, scan_below=5):  # pragma: no cover
     """Which of the cells ``cand`` have an edge (two nodes) on a sliding surface (paper
     §3.1): a node is on it when ``flagged`` (shared with a converted cell, or in contact
     with another body), within ``wall_tol`` of a wall, or closer than ``dist`` to a
-    particle ``px``. Each node is classified once (a sorted sweep over the particles);
-    the compiled form of ``conversion.sliding_surface_cells`` over ``Simulation.
-    _surface_nodes`` for the candidate cells."""
+    particle ``px``. Each node is classified once (a sorted sweep over the particles, or
+    for fewer than ``scan_below`` cells, the usual few, a scan of the same range without
+    the sort: the same answer); the compiled form of ``conversion.sliding_surface_cells``
+    over ``Simulation._surface_nodes`` for the candidate cells."""
     state = np.zeros(x.shape[0], dtype=np.int8)  # 0 unknown, 1 on the surface, 2 not
-    order = np.argsort(px[:, 0])
-    xs = px[order, 0]
+    scan = cand.shape[0] < scan_below
+    if scan:
+        order, xs = np.zeros(0, dtype=np.int64), np.zeros(0)
+    else:
+        order = np.argsort(px[:, 0])
+        xs = px[order, 0]
     out = np.zeros(cand.shape[0], dtype=np.bool_)
     for k in range(cand.shape[0]):
         count = 0
@@ -961,7 +980,10 @@ def sliding_surface_candidates(cand, cells, x, flagged, wall_p, wall_n, wall_tol
                             + (x[nd, 1] - wall_p[w, 1]) * wall_n[w, 1] <= wall_tol):
                         on = True
                 if not on:
-                    on = _near_sorted(px, order, xs, x[nd, 0], x[nd, 1], dist)
+                    if scan:
+                        on = _near_scan(px, x[nd, 0], x[nd, 1], dist)
+                    else:
+                        on = _near_sorted(px, order, xs, x[nd, 0], x[nd, 1], dist)
                 state[nd] = 1 if on else 2
             if state[nd] == 1:
                 count += 1
@@ -1236,23 +1258,67 @@ class GhostSearch:
         return self.cells
 
     def _append(self, fe, P, n0: int) -> None:
-        """Particles n0.. were appended: add the active cells within R of them."""
-        # a cell left out now can close in by the new particle's move from now (≤ d_max
-        # later) plus its centroid's, ≤ d_max(later) + d_max(now) from the build
-        d_now = max(_max_displacement(np.ascontiguousarray(P.x[:n0]), self._xp0),
-                    _max_displacement(fe.x, self._xn0))
+        """Particles n0.. were appended: add the active cells within R of them (and drop
+        the cells that left, as :meth:`update` would next), in one compiled call
+        (:func:`_ghost_append_kernel`; its steps: :func:`_ghost_append_numpy`)."""
+        d_now, self.cells, self._xp0 = _ghost_append_kernel(
+            np.ascontiguousarray(P.x), n0, self._xp0, fe.x, self._xn0, fe.active, fe.cells,
+            self.cells, self._radius)
         self._d_ext = max(self._d_ext, d_now)
-        act = np.flatnonzero(fe.active)
-        near = any_point_within(fe.node_mean(fe.x, act), np.ascontiguousarray(P.x[n0:]),
-                                self._radius)
-        self.cells = np.union1d(self.cells, act[near])
-        self._xp0 = np.concatenate([self._xp0, P.x[n0:]])
         self._n_particles = P.n
         self._ids = (int(P.id[0]), int(P.id[P.n - 1]))
         self.n_appends += 1
 
     def _displacement(self, fe, P) -> float:
         return max(_max_displacement(P.x, self._xp0), _max_displacement(fe.x, self._xn0))
+
+
+def _ghost_append_numpy(px, n0, xp0, fe, xn0, cells, radius):
+    """:meth:`GhostSearch._append` in separate steps: the reference of
+    :func:`_ghost_append_kernel`."""
+    # a cell left out now can close in by the new particle's move from now (≤ d_max
+    # later) plus its centroid's, ≤ d_max(later) + d_max(now) from the build
+    d_now = max(_max_displacement(np.ascontiguousarray(px[:n0]), xp0),
+                _max_displacement(fe.x, xn0))
+    act = np.flatnonzero(fe.active)
+    near = any_point_within(fe.node_mean(fe.x, act), np.ascontiguousarray(px[n0:]), radius)
+    cells = np.union1d(cells, act[near])
+    return d_now, cells[fe.active[cells]], np.concatenate([xp0, px[n0:]])
+
+
+@numba.njit(cache=True)
+def _ghost_append_kernel(px, n0, xp0, x, xn0, active, cells, old, radius):  # pragma: no cover
+    """:func:`_ghost_append_numpy` in one pass: (d_now, the sorted active cells of ``old``
+    and those whose centroid ((x₀ + x₁) + x₂)/3 is within ``radius`` of a particle n0..,
+    the particles' reference positions with the new ones appended)."""
+    d_a = _max_displacement(px[:n0], xp0)
+    d_b = _max_displacement(x, xn0)
+    d_now = d_b if d_b > d_a else d_a  # Python's max(d_a, d_b)
+    n_act = 0
+    for c in range(active.shape[0]):
+        if active[c]:
+            n_act += 1
+    act = np.empty(n_act, dtype=np.int64)
+    xc = np.empty((n_act, 2))
+    k = 0
+    for c in range(active.shape[0]):
+        if active[c]:
+            act[k] = c
+            a, b, d = cells[c, 0], cells[c, 1], cells[c, 2]
+            for j in range(2):
+                xc[k, j] = (x[a, j] + x[b, j] + x[d, j]) / 3.0
+            k += 1
+    near = any_point_within(xc, np.ascontiguousarray(px[n0:]), radius)
+    keep = np.zeros(active.shape[0], dtype=np.bool_)
+    for i in range(old.shape[0]):
+        keep[old[i]] = active[old[i]]
+    for i in range(n_act):
+        if near[i]:
+            keep[act[i]] = True
+    xp = np.empty((px.shape[0] - n0 + xp0.shape[0], 2))
+    xp[:xp0.shape[0]] = xp0
+    xp[xp0.shape[0]:] = px[n0:]
+    return d_now, np.flatnonzero(keep).astype(np.int64), xp
 
 
 @numba.njit(cache=True)

@@ -17,6 +17,8 @@ from fesph_fenicsx.interface import (
     VerletPairs,
     _any_point_within_sweep,
     _cell_h,
+    _ghost_append_kernel,
+    _ghost_append_numpy,
     _ghost_fields,
     _max_cell_h,
     any_point_within,
@@ -30,6 +32,7 @@ from fesph_fenicsx.interface import (
     points_in_active_cells,
     points_in_cells,
     segment_geometry,
+    sliding_surface_candidates,
 )
 from fesph_fenicsx.sph import NU, SPHOptions
 
@@ -490,6 +493,33 @@ def test_sliding_surface_candidates_match_the_node_classification():
     assert sim.comm.allreduce(checked) > hits
 
 
+def test_sliding_surface_scan_equals_the_sorted_sweep():
+    """The scan the sliding-surface test takes for a few cells gives the sorted sweep's
+    answers, on random meshes and particles, with particles exactly dist away from nodes
+    (not near) and exactly at the sweep's x range ends, flags and a wall."""
+    rng = np.random.default_rng(SEED + 11)
+    pts = rng.uniform(0.0, 1.0, (120, 2))
+    cells = Delaunay(pts).simplices.astype(np.int64)
+    wall_p, wall_n = np.array([[0.0, 0.05]]), np.array([[0.0, 1.0]])
+    hits = 0
+    for trial in range(40):
+        dist = 0.02 + 0.03 * rng.uniform()
+        px = rng.uniform(0.0, 1.0, (int(rng.integers(0, 80)), 2))
+        nodes = rng.choice(pts.shape[0], 6)
+        ties = np.concatenate([pts[nodes[:2]] + [dist, 0.0], pts[nodes[2:4]] - [0.0, dist],
+                               pts[nodes[4:]] + [0.6 * dist, 0.8 * dist]])
+        px = np.concatenate([px, ties])
+        flagged = rng.uniform(size=pts.shape[0]) < 0.1
+        for k in (1, 2, 3, 4, 20):
+            cand = rng.choice(cells.shape[0], k, replace=False).astype(np.int64)
+            args = (cand, cells, pts, flagged, wall_p, wall_n, 1e-9, px, dist)
+            ref = sliding_surface_candidates(*args, 0)  # always the sorted sweep
+            assert np.array_equal(sliding_surface_candidates(*args, 10**9), ref)
+            assert np.array_equal(sliding_surface_candidates(*args), ref)
+            hits += int(ref.sum())
+    assert 0 < hits
+
+
 def test_ghost_list_keeps_a_cell_that_closes_in_after_an_append():
     """GhostSearch after an append: a cell's nodes move out and back past their build
     positions while an appended particle, just beyond R from the centroid at the append,
@@ -523,3 +553,34 @@ def test_ghost_list_keeps_a_cell_that_closes_in_after_an_append():
     c = fe.node_mean(fe.x, np.array([0]))[0]
     assert np.hypot(c[0] - xb[0] - 0.059, c[1] - xb[1]) < 2.0 * 0.5 * (1.02 + 1.0)
     assert cells.tolist() == [0]
+
+
+@pytest.mark.parametrize("n_pts", [5, 60])
+def test_ghost_append_kernel_matches_its_steps(n_pts):
+    """GhostSearch._append's one compiled call gives what its NumPy steps give: the
+    displacement bound, the sorted active cells of the old list and those near the new
+    particles (few and many: the direct and the binned search), and the reference
+    positions with the new particles appended."""
+    from types import SimpleNamespace as NS
+
+    rng = np.random.default_rng(SEED + 7)
+    pts = rng.uniform(0.0, 1.0, (300, 2))
+    cells = Delaunay(pts).simplices.astype(np.int64)
+    for trial in range(6):
+        x0 = pts + rng.normal(0.0, 0.01, pts.shape)
+        x = x0 + rng.normal(0.0, 0.005, pts.shape)
+        active = rng.uniform(size=cells.shape[0]) < 0.6
+        fe = NS(x=x, active=active, cells=cells,
+                node_mean=lambda f, c: (f[cells[c, 0]] + f[cells[c, 1]] + f[cells[c, 2]]) / 3.0)
+        old = np.flatnonzero(rng.uniform(size=cells.shape[0]) < 0.2).astype(np.int64)
+        n0 = int(rng.integers(1, 40))
+        xp0 = rng.uniform(0.0, 1.0, (n0, 2))
+        px = np.concatenate([xp0 + rng.normal(0.0, 0.01, xp0.shape),
+                             rng.uniform(0.0, 1.0, (n_pts if trial else 0, 2))])
+        radius = 0.05 * (1 + trial % 3)
+        got = _ghost_append_kernel(px, n0, xp0, x, x0, active, cells, old, radius)
+        ref = _ghost_append_numpy(px, n0, xp0, fe, x0, old, radius)
+        assert got[0] == ref[0] and got[0] > 0.0
+        assert got[1].dtype == ref[1].dtype and np.array_equal(got[1], ref[1])
+        assert np.array_equal(got[2], ref[2])
+        assert active[got[1]].all() and (trial == 0 or got[1].size > active[old].sum())
