@@ -14,6 +14,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.spatial import cKDTree
 
+from .interface import sliding_surface_candidates
 from .sph import smoothing_length
 
 Array = npt.NDArray[np.float64]
@@ -115,6 +116,30 @@ def _cell_particle_kernel(cells, nodes, share, v, x, area0, h_factor, rho, rho0,
         eps_o[i] = eps_p[c]
         mat_o[i], body_o[i], src_o[i] = mat[c], body[c], source[c]
     return m_o, rho_o, rho0_o, x_o, v_o, h0_o, sdev_o, p_o, e_o, eps_o, mat_o, body_o, src_o
+
+
+@numba.njit(cache=True)
+def count_conversion_candidates(active, eps_p, conversion_strain):  # pragma: no cover
+    """How many cells :func:`conversion_candidates` would give (no array to hand back: the
+    test of the many steps without one)."""
+    k = 0
+    for c in range(active.shape[0]):
+        if active[c] and eps_p[c] >= conversion_strain[c]:
+            k += 1
+    return k
+
+
+@numba.njit(cache=True)
+def sliding_surface_conversions(active, eps_p, conversion_strain, cells, x, flagged, wall_p,
+                                wall_n, wall_tol, px, dist):  # pragma: no cover
+    """The candidates on a sliding surface in one call: ``cand[sliding_surface_candidates(
+    cand, cells, x, ...)]`` with ``cand = conversion_candidates(active, eps_p,
+    conversion_strain)`` (the arguments after ``cells`` are the surface test's)."""
+    cand = conversion_candidates(active, eps_p, conversion_strain)
+    if cand.shape[0] == 0:
+        return cand
+    return cand[sliding_surface_candidates(cand, cells, x, flagged, wall_p, wall_n, wall_tol,
+                                           px, dist)]
 
 
 @numba.njit(cache=True)

@@ -22,7 +22,9 @@ from .conversion import (
     allgather_particle_data,
     cell_particle_data,
     conversion_candidates,
+    count_conversion_candidates,
     lattice_particle_data,
+    sliding_surface_conversions,
 )
 from .fe import FESolid
 from .interface import (
@@ -627,13 +629,19 @@ class Simulation:
     def _on_sliding_surface(self, cells: np.ndarray) -> np.ndarray:
         """Whether each of the active cells ``cells`` has an edge on a sliding surface: the
         compiled form of ``sliding_surface_cells(fe, self._surface_nodes(...))``."""
+        return sliding_surface_candidates(cells, *self._surface_test_args())
+
+    def _surface_test_args(self) -> tuple:
+        """The arguments of :func:`~fesph_fenicsx.interface.sliding_surface_candidates`
+        after the cells: the mesh, the flagged nodes (shared with a converted cell, or in
+        contact with another body), the walls and the particles with their distance."""
         fe, P = self.fe, self.particles
         flagged = self._converted_nodes
         if self._contact_gids.size:  # touching another body
             flagged = flagged | np.isin(fe.global_node, self._contact_gids)
         dist = 2.0 * self._particle_radius_max() if P.n else 0.0
-        return sliding_surface_candidates(cells, fe.cells, fe.x, flagged, self._wall_points,
-                                          self._wall_normals, self._wall_tol, P.x, dist)
+        return (fe.cells, fe.x, flagged, self._wall_points, self._wall_normals,
+                self._wall_tol, P.x, dist)
 
     def _surface_segments(self):
         """Collective. The FE surface for the slide lines, kept until the surface changes:
@@ -689,13 +697,18 @@ class Simulation:
         momentum of its node shares. The averaging loss goes into the particle's e."""
         fe, s = self.fe, self.settings
         with self.timers("conversion"):
-            cells = conversion_candidates(fe.active, fe.state.eps_p, fe.par.conversion_strain)
+            cand = (fe.active, fe.state.eps_p, fe.par.conversion_strain)
+            if not self._any_rank(count_conversion_candidates(*cand) > 0):
+                return  # most steps
+            if s.convert_anywhere:
+                cells = conversion_candidates(*cand)
+            elif self.comm.size == 1:  # the same cells in one call
+                cells = sliding_surface_conversions(*cand, *self._surface_test_args())
+            else:
+                cells = conversion_candidates(*cand)
+                cells = cells[self._on_sliding_surface(cells)]
             if not self._any_rank(cells.size > 0):
                 return
-            if not s.convert_anywhere:
-                cells = cells[self._on_sliding_surface(cells)]
-                if not self._any_rank(cells.size > 0):
-                    return
             # In input-mesh order, the particles' order (allgather_particle_data then has
             # nothing to sort on one rank); the order changes nothing else here.
             src = fe.input_cell[cells]

@@ -473,7 +473,11 @@ def test_sliding_surface_candidates_match_the_node_classification():
     sliding_surface_cells over Simulation._surface_nodes (the readable two-step form), step
     by step through the conversions of a coupled Taylor run, for every cell past ε_conv and
     for all active cells."""
-    from fesph_fenicsx.conversion import sliding_surface_cells
+    from fesph_fenicsx.conversion import (
+        count_conversion_candidates,
+        sliding_surface_cells,
+        sliding_surface_conversions,
+    )
 
     sim = Simulation(taylor_scene(MPI.COMM_WORLD, 1),
                      Settings(method="coupled", end_time=12e-6, rest_fraction=None))
@@ -482,6 +486,7 @@ def test_sliding_surface_candidates_match_the_node_classification():
         sim.step()
         if sim.n % 10:
             continue
+        cand = (fe.active, fe.state.eps_p, fe.par.conversion_strain)
         for sel in (fe.active & (fe.state.eps_p >= fe.par.conversion_strain), fe.active):
             cells = np.flatnonzero(sel)
             ref = sliding_surface_cells(fe, sim._surface_nodes(fe.cells[cells]))[cells]
@@ -489,6 +494,12 @@ def test_sliding_surface_candidates_match_the_node_classification():
             np.testing.assert_array_equal(got, ref)
             checked += cells.size
             hits += int(got.sum())
+        # the one-call form of the conversion step: candidates, then those on the surface
+        both = sliding_surface_conversions(*cand, *sim._surface_test_args())
+        first = np.flatnonzero(cand[0] & (cand[1] >= cand[2]))
+        assert count_conversion_candidates(*cand) == first.size
+        assert both.dtype == np.int64
+        np.testing.assert_array_equal(both, first[sim._on_sliding_surface(first)])
     assert sim.comm.allreduce(hits) > 0 and sim.particles.n > 0
     assert sim.comm.allreduce(checked) > hits
 
