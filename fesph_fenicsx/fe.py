@@ -213,38 +213,6 @@ def _predict_velocity_kernel(v_old, f, inv_mass, dt_avg, fixed_flat, node_active
     return v
 
 
-@numba.njit(cache=True, error_model="numpy")
-def _lumped_mass_kernel(cells, share, active, n_nodes):  # pragma: no cover
-    """One rank's :meth:`FESolid.update_mass` in one pass and with its bits: each node's
-    mass is the sum of its cells' shares (an inactive cell's as + 0.0) in the order of
-    ``cells.ravel()``, as ``np.bincount`` adds them; a node without an active cell whose
-    sum is round-off (< 1e-12 of the largest) is massless; returns mass, mass > 0 and 1/m
-    (0 where massless)."""
-    mass = np.zeros(n_nodes)
-    count = np.zeros(n_nodes, dtype=np.int64)
-    for c in range(cells.shape[0]):
-        on = 1.0 if active[c] else 0.0
-        for a in range(3):
-            nd = cells[c, a]
-            mass[nd] += share[c, a] * on
-            if active[c]:
-                count[nd] += 1
-    big = 0.0  # NumPy's max(initial=0): NaN if any is NaN
-    for i in range(n_nodes):
-        if np.isnan(mass[i]):
-            big = np.nan
-            break
-        big = max(big, mass[i])
-    tol = 1e-12 * (big if big > 1e-300 else 1e-300)  # Python's max(1e-300, big)
-    node_active = np.empty(n_nodes, dtype=np.bool_)
-    inv = np.empty(n_nodes)
-    for i in range(n_nodes):
-        if count[i] == 0 and mass[i] < tol:
-            mass[i] = 0.0
-        node_active[i] = mass[i] > 0.0
-        inv[i] = 1.0 / mass[i] if node_active[i] else 0.0
-    return mass, node_active, inv
-
 
 def _f64(a) -> Array:
     return np.ascontiguousarray(a, dtype=np.float64)
@@ -568,3 +536,37 @@ class FESolid:
 
     def internal_energy(self) -> float:
         return float((self.cell_mass * self.state.e * self.active).sum())
+
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _lumped_mass_kernel(cells, share, active, n_nodes):  # pragma: no cover
+    """One rank's :meth:`FESolid.update_mass` in one pass and with its bits: each node's
+    mass is the sum of its cells' shares (an inactive cell's as + 0.0) in the order of
+    ``cells.ravel()``, as ``np.bincount`` adds them; a node without an active cell whose
+    sum is round-off (< 1e-12 of the largest) is massless; returns mass, mass > 0 and 1/m
+    (0 where massless)."""
+    mass = np.zeros(n_nodes)
+    count = np.zeros(n_nodes, dtype=np.int64)
+    for c in range(cells.shape[0]):
+        on = 1.0 if active[c] else 0.0
+        for a in range(3):
+            nd = cells[c, a]
+            mass[nd] += share[c, a] * on
+            if active[c]:
+                count[nd] += 1
+    big = 0.0  # NumPy's max(initial=0): NaN if any is NaN
+    for i in range(n_nodes):
+        if np.isnan(mass[i]):
+            big = np.nan
+            break
+        big = max(big, mass[i])
+    tol = 1e-12 * (big if big > 1e-300 else 1e-300)  # Python's max(1e-300, big)
+    node_active = np.empty(n_nodes, dtype=np.bool_)
+    inv = np.empty(n_nodes)
+    for i in range(n_nodes):
+        if count[i] == 0 and mass[i] < tol:
+            mass[i] = 0.0
+        node_active[i] = mass[i] > 0.0
+        inv[i] = 1.0 / mass[i] if node_active[i] else 0.0
+    return mass, node_active, inv
