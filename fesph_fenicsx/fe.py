@@ -213,7 +213,6 @@ def _predict_velocity_kernel(v_old, f, inv_mass, dt_avg, fixed_flat, node_active
     return v
 
 
-
 def _f64(a) -> Array:
     return np.ascontiguousarray(a, dtype=np.float64)
 
