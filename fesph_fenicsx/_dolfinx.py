@@ -145,7 +145,8 @@ def packed_cell_coefficients(L, fn, cell_dofs) -> tuple | None:
     tenth of an assembly). ``cell_dofs`` is each local cell's block dof in ``fn``. The layout
     is checked here with distinct values, so a DOLFINx that packs differently gets None:
     then assemble as usual."""
-    coeffs = dolfinx.fem.assemble.pack_coefficients(L)
+    cpp_form = getattr(L, "_cpp_object", L)  # >= 0.7 packs the C++ form
+    coeffs = dolfinx.fem.assemble.pack_coefficients(cpp_form)
     if len(coeffs) != 1:
         return None
     (key, arr), = coeffs.items()
@@ -154,12 +155,12 @@ def packed_cell_coefficients(L, fn, cell_dofs) -> tuple | None:
         return None
     saved = fn.x.array.copy()
     fn.x.array[:] = np.arange(1.0, n + 1.0)  # distinct values: the probe shows the layout
-    probe = dolfinx.fem.assemble.pack_coefficients(L)[key]
+    probe = dolfinx.fem.assemble.pack_coefficients(cpp_form)[key]
     fn.x.array[:] = saved
     if not np.array_equal(probe, np.arange(1.0, n + 1.0).reshape(-1, arr.shape[1])[cell_dofs]):
         return None
     arr = np.ascontiguousarray(arr)
-    return dolfinx.fem.assemble.pack_constants(L), {key: arr}, arr
+    return dolfinx.fem.assemble.pack_constants(cpp_form), {key: arr}, arr
 
 
 def assemble_vector_packed(b: npt.NDArray[np.float64], L, constants, coeffs) -> None:
