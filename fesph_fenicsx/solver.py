@@ -13,6 +13,7 @@ import time
 from collections import defaultdict
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from mpi4py import MPI
 
@@ -56,7 +57,7 @@ from .interface import (
 )
 from .materials import PointParameters
 from .scene import Scene
-from .sph import NeighbourSearch, ParticleSet, SPHOptions, compute_rates
+from .sph import NU, NeighbourSearch, ParticleSet, SPHOptions, compute_rates
 
 METHODS = ("fe", "sph", "coupled")
 _NO_REACH = np.zeros(0)
@@ -67,6 +68,12 @@ _NO_REACH = np.zeros(0)
 #: search, in-cell test, correction, write-back) in one compiled call; tests switch it off
 #: to compare with the separate steps.
 _ONE_CALL_SLIDE = True
+
+#: The particles' predictor (v^{n+½}, walls, x^{n+1}, axis reflection) and the constitutive
+#: part of their update (continuity, the shared update, the energy, the base of eq. (2)) each
+#: in one compiled call (:func:`_sph_predict_kernel`, :func:`_sph_update_kernel`) instead of
+#: ~10–20 small NumPy calls; tests switch it off to compare with the NumPy steps.
+_ONE_CALL_PARTICLES = True
 
 
 class InstabilityError(RuntimeError):
@@ -592,6 +599,15 @@ class Simulation:
     def _sph_predict(self, dt, dt_avg):
         """Particles: v^{n+½}, the walls, x^{n+1} (rings reflected at the axis)."""
         P = self.particles
+        a = self.a_particles
+        if _ONE_CALL_PARTICLES and a.shape[0] == P.n:
+            with self.timers("velocity"):  # the walls ("contact") included
+                x, v = P.x, P.v
+                v_old, work = _sph_predict_kernel(
+                    x, v, a, P.m, float(dt), float(dt_avg), self.particle_radius(),
+                    self._wall_points, self._wall_normals, self.mode == "axisymmetric")
+            self.booked_particles["particle_contact"] += work
+            return v_old, v
         with self.timers("velocity"):
             v_old = P.v.copy()
             v = v_old + dt_avg * self.a_particles
@@ -612,6 +628,24 @@ class Simulation:
         update and eq. (2) for h."""
         P = self.particles
         rates = self._particle_rates()
+        if _ONE_CALL_PARTICLES:
+            with self.timers("constitutive"):
+                par = self._particle_par()
+                pairwise = self.settings.sph_energy == "pairwise"
+                h = P.h  # receives ρ₀/ρ, the base of eq. (2)
+                status = _sph_update_kernel(
+                    P.rho, P.e, P.p, P.sdev, P.eps_p, P.q, rates.D, rates.W, float(dt),
+                    rates.de_dt if pairwise else rates.de_visc_dt,
+                    self._de_at_n if pairwise else _NO_RATES, pairwise,
+                    par.rho0, par.c0, par.s, par.gamma0, par.G, par.Y0, P.rho0, h)
+                if status == -1:
+                    # NumPy's power on purpose: the compiled pow differs in the last bit.
+                    h **= 1.0 / NU[self.mode]
+                    h *= P.h0
+                    return
+                if status == -2:
+                    raise AssertionError("unreachable: the update and the EOS disagree")
+            # A particle past the EOS limit (nothing written): the steps below report it.
         with self.timers("constitutive"):
             trD = np.trace(rates.D, axis1=1, axis2=2)
             rho_new = P.rho * (1.0 - 0.5 * dt * trD) / (1.0 + 0.5 * dt * trD)
@@ -1030,3 +1064,74 @@ class Simulation:
                 callback(self)
             if self.n % check_every == 0 and self.at_rest():
                 break
+
+
+_NO_RATES = np.zeros(0)
+
+
+@numba.njit(cache=True)
+def _sph_predict_kernel(x, v, a, m, dt, dt_avg, reach, wall_p, wall_n, axi
+                        ):  # pragma: no cover
+    """:meth:`Simulation._sph_predict` in one pass, in place on the rows ``x`` and ``v``:
+    v^{n+½} = v^{n−½} + Δt̄ a, the walls (:func:`~fesph_fenicsx.interface.
+    wall_velocity_constraint`), x^{n+1} = xⁿ + Δt v^{n+½}, and (``axi``) a ring behind the
+    axis reflected with its radial velocity. Returns (v^{n−½}, the work the walls take
+    out, J); same operations and order as the NumPy steps."""
+    n = x.shape[0]
+    v_old = v.copy()
+    for i in range(n):
+        for c in range(2):
+            v[i, c] = v_old[i, c] + dt_avg * a[i, c]
+    work = wall_velocity_constraint(x, v_old, v, m, dt, reach, n, wall_p, wall_n)
+    for i in range(n):
+        for c in range(2):
+            x[i, c] = x[i, c] + dt * v[i, c]
+        if axi and x[i, 0] < 0.0:
+            x[i, 0] *= -1.0
+            v[i, 0] *= -1.0
+    return v_old, work
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _sph_update_kernel(rho, e, p, sdev, eps_p, q, D, W, dt, de, de_prev, pairwise, rho0, c0,
+                       s, gamma0, G, Y0, rho_ref, base):  # pragma: no cover
+    """The constitutive part of :meth:`Simulation._sph_update` in one pass, in place on the
+    particles' rows: ρⁿ⁺¹ = ρⁿ(1 − ½Δt tr D)/(1 + ½Δt tr D), the shared update
+    (:func:`~fesph_fenicsx.constitutive._update_kernel`, q = 0), then the energy: pairwise,
+    eⁿ⁺¹ = eⁿ + Δt ½(ė + ė_prev) (ė alone for the rows ``de_prev`` does not have) and
+    p(ρⁿ⁺¹, eⁿ⁺¹); else eⁿ⁺¹ += Δt ė (``de`` the viscous heating). ``base`` receives
+    ρ_ref/ρⁿ⁺¹, the base of eq. (2) (the power stays NumPy's). Same operations and order as
+    the NumPy steps.
+
+    Returns:
+        −1; or the first particle past the EOS limit (then nothing is written); or −2 if the
+        pressure rejects a density the update accepted (cannot happen: the same test).
+    """
+    n = rho.shape[0]
+    hdt = 0.5 * dt
+    rho_new = np.empty(n)
+    for i in range(n):
+        trD = D[i, 0, 0] + D[i, 1, 1] + D[i, 2, 2]
+        rho_new[i] = rho[i] * (1.0 - hdt * trD) / (1.0 + hdt * trD)
+    e_old = e.copy()
+    all_points = np.zeros(0, dtype=np.bool_)  # no point failed; update every point
+    bad = constitutive._update_kernel(rho, e, p, sdev, eps_p, q, rho_new, D, W, dt,
+                                      np.zeros(n), all_points, all_points, rho0, c0, s,
+                                      gamma0, G, Y0)
+    if bad >= 0:
+        return bad
+    if pairwise:
+        k = min(de_prev.shape[0], n)
+        for i in range(n):
+            rate = 0.5 * (de[i] + de_prev[i]) if i < k else de[i]
+            e[i] = e_old[i] + dt * rate
+        p_new, bad = constitutive._pressure_kernel(rho, e, rho0, c0, s, gamma0)
+        if bad >= 0:
+            return -2
+        p[:] = p_new
+    else:
+        for i in range(n):
+            e[i] = e[i] + dt * de[i]
+    for i in range(n):
+        base[i] = rho_ref[i] / rho[i]
+    return -1

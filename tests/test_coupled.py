@@ -420,6 +420,153 @@ def test_one_call_slide_lines_report_faults_as_the_separate_steps(monkeypatch, f
             else "needs a mass > 0" in errors[0][1]), errors[0]
 
 
+def _particle_run(case: str) -> Simulation:
+    """The runs that compare the particles' one-call predictor and update with the NumPy
+    steps: the coupled Taylor impact (both energy forms), pure SPH on the paper's lattice,
+    and a plane-strain collision of two blocks, one of them pressed onto a floor."""
+    from test_sph_physics import block_lattice, block_scene
+
+    from fesph_fenicsx.scene import Body
+
+    comm = MPI.COMM_WORLD
+    if case == "plane_strain":
+        blocks = [(2e-3, Body(TAYLOR_STEEL, (50.0, 10.0))),
+                  (1e-3, Body(TAYLOR_STEEL, (-50.0, -300.0)))]
+        return Simulation(block_scene(comm, blocks, 1e-3, 0.2e-3, walls=(FLOOR,)),
+                          Settings(method="sph", end_time=1e-6, rest_fraction=None,
+                                   lattice=block_lattice(blocks, 1e-3, 0.2e-3)))
+    if case == "sph":
+        return Simulation(taylor_scene(comm, 1), Settings(
+            method="sph", lattice={0: (10, 63)}, end_time=3e-6, rest_fraction=None))
+    return Simulation(taylor_scene(comm, 1), Settings(
+        method="coupled", end_time=6e-6, rest_fraction=None,
+        sph_energy="constitutive" if case == "coupled_constitutive" else "pairwise"))
+
+
+@pytest.mark.parametrize("case", ["coupled", "coupled_constitutive", "sph", "plane_strain"])
+def test_one_call_particle_steps_equal_the_numpy_steps(monkeypatch, case):
+    """The particles' predictor and constitutive update in one compiled call each leave a
+    run where the NumPy steps leave it, bit for bit: every particle field, the FE nodes, the
+    booked energies, the time and the step count."""
+    import fesph_fenicsx.solver as solver
+
+    if MPI.COMM_WORLD.size > 1:  # the mesh partition, so the particle order, can differ
+        pytest.skip("compares two runs, whose partitions can differ under mpirun")
+    out = []
+    for one_call in (True, False):
+        monkeypatch.setattr(solver, "_ONE_CALL_PARTICLES", one_call)
+        sim = _particle_run(case)
+        sim.run()
+        P = sim.particles
+        out.append(({k: b[:P.n].copy() for k, b in P._buf.items()},
+                    (sim.fe.x.copy(), sim.fe.v.copy()),
+                    (sim.t, sim.n, sim.conversions, dict(sim.booked_particles))))
+    (a, fa, ra), (b, fb, rb) = out
+    assert ra == rb, (ra, rb)
+    assert a["m"].shape[0] > 0 and ra[1] > 10
+    if case in ("sph", "plane_strain"):  # the walls acted on particles
+        assert ra[3]["particle_contact"] > 0.0, ra
+    for k in a:
+        assert a[k].dtype == b[k].dtype and np.array_equal(a[k], b[k]), k
+    for u, w in zip(fa, fb):
+        assert np.array_equal(u, w)
+
+
+def _small_sph_run() -> Simulation:
+    """A pure-SPH Taylor rod (4 × 20 particles, on this rank alone) after 30 steps: the
+    impact has compressed and yielded the particles at the wall."""
+    sim = Simulation(taylor_scene(MPI.COMM_SELF, 1), Settings(method="sph",
+                                                              lattice={0: (4, 20)}))
+    for _ in range(30):
+        sim.step()
+    assert sim.particles.eps_p.max() > 0.0
+    return sim
+
+
+def _snapshot(sim):
+    P = sim.particles
+    return ({k: b.copy() for k, b in P._buf.items()}, dict(sim.booked_particles))
+
+
+def _restore(sim, snap):
+    bufs, booked = snap
+    for k, b in bufs.items():
+        sim.particles._buf[k][...] = b
+    sim.booked_particles.clear()
+    sim.booked_particles.update(booked)
+
+
+def test_one_call_particle_predictor_reflects_and_meets_walls_as_the_numpy_steps(
+        monkeypatch):
+    """The one-call predictor of the particles gives the NumPy steps' v^{n−½}, v^{n+½},
+    x^{n+1} and wall work, bit for bit, with rings driven across the axis (reflected) and
+    particles driven into the floor (stopped on it)."""
+    import fesph_fenicsx.solver as solver
+
+    sim = _small_sph_run()
+    P = sim.particles
+    dt = sim.dt_prev
+    axis = np.argsort(P.x[:, 0])[:3]
+    floor = np.argsort(P.x[:, 1])[:4]
+    P.x[axis, 0] = 1e-7
+    sim.a_particles[axis, 0] = -1e4 / dt  # about 1 m/s·Δt past the axis in one step
+    sim.a_particles[floor, 1] = -1e5 / dt
+    snap = _snapshot(sim)
+    out = []
+    for one_call in (True, False):
+        monkeypatch.setattr(solver, "_ONE_CALL_PARTICLES", one_call)
+        _restore(sim, snap)
+        v_old, v = sim._sph_predict(dt, dt)
+        out.append((v_old.copy(), v.copy(), P.x.copy(), P.v.copy(),
+                    sim.booked_particles["particle_contact"]))
+    for u, w in zip(*out):
+        assert np.array_equal(u, w)
+    x, v = out[0][2], out[0][3]
+    assert (x[axis, 0] > 0.0).all() and (v[axis, 0] > 0.0).all()  # reflected
+    assert out[0][4] > snap[1].get("particle_contact", 0.0)  # the floor took work
+    assert np.array_equal(out[0][0], snap[0]["v"][:P.n])
+
+
+@pytest.mark.parametrize("fault", [None, "eos_limit"])
+@pytest.mark.parametrize("energy", ["pairwise", "constitutive"])
+def test_one_call_particle_update_equals_the_numpy_steps(monkeypatch, energy, fault):
+    """The one-call constitutive update of the particles (continuity, the shared update,
+    the energy, eq. (2) for h) writes what the NumPy steps write, bit for bit, in both
+    energy forms and with fewer previous energy rates than particles (particles added since);
+    a particle past the EOS limit leaves the state unchanged and the same pending error,
+    naming the particle, both ways."""
+    import fesph_fenicsx.solver as solver
+
+    sim = _small_sph_run()
+    sim.settings = dataclasses.replace(sim.settings, sph_energy=energy)
+    P = sim.particles
+    rates = sim._particle_rates()
+    sim._particle_rates = lambda *args, **kwargs: rates  # the same rates for both paths
+    sim._de_at_n = sim._de_at_n[:-5].copy()
+    if fault:
+        par = sim._particle_par()
+        P.rho[3] = 1.01 * par.rho0[3] * par.s[3] / (par.s[3] - 1.0)
+    snap = _snapshot(sim)
+    out = []
+    for one_call in (True, False):
+        monkeypatch.setattr(solver, "_ONE_CALL_PARTICLES", one_call)
+        _restore(sim, snap)
+        sim._pending_error = None
+        sim._sph_update(sim.dt_prev)
+        out.append(({k: b[:P.n].copy() for k, b in P._buf.items()}, sim._pending_error))
+    (a, err_a), (b, err_b) = out
+    assert err_a == err_b
+    for k in a:
+        assert np.array_equal(a[k], b[k]), k
+    changed = [k for k in a if not np.array_equal(a[k], snap[0][k][:P.n])]
+    if fault:
+        assert err_a.startswith("particle 3 at ") and "Mie-Grueneisen limit" in err_a, err_a
+        assert changed == ["h"], changed  # only eq. (2), from the unchanged density
+    else:
+        assert err_a is None
+        assert {"rho", "e", "p", "sdev", "h"} <= set(changed), changed
+
+
 def test_particle_radius_follows_the_particle_set():
     """Simulation.particle_radius() is kept between steps but always equals h₀/(2 h_factor)
     of the current particles (new ones included) and cannot be written into."""
