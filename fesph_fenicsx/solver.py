@@ -597,7 +597,9 @@ class Simulation:
                 fe.failed |= fe.active & (fe.state.eps_p >= fe.par.failure_strain)
 
     def _sph_predict(self, dt, dt_avg):
-        """Particles: v^{n+½}, the walls, x^{n+1} (rings reflected at the axis)."""
+        """Particles: v^{n+½}, the walls, x^{n+1} (rings reflected at the axis). Returns
+        (v^{n−½}, v^{n+½}); one compiled call (:func:`_sph_predict_kernel`) unless
+        ``_ONE_CALL_PARTICLES`` is off."""
         P = self.particles
         a = self.a_particles
         if _ONE_CALL_PARTICLES and a.shape[0] == P.n:
@@ -625,7 +627,9 @@ class Simulation:
 
     def _sph_update(self, dt) -> None:
         """D and W from v^{n+½} at x^{n+1} (eq. 1), continuity, the shared constitutive
-        update and eq. (2) for h."""
+        update and eq. (2) for h. After the rates, one compiled call
+        (:func:`_sph_update_kernel`) and NumPy's power, unless ``_ONE_CALL_PARTICLES`` is
+        off or a particle is past the EOS limit (the NumPy steps then report it)."""
         P = self.particles
         rates = self._particle_rates()
         if _ONE_CALL_PARTICLES:
