@@ -441,7 +441,7 @@ def _particle_slide_step(rows, seg, fx, fv, fm, px, pv, pm, reach, R, xi_tol, ce
     first segment of zero (or NaN) length, −1 if none (then nothing else was done: status
     −3, the list untouched); status, slave particles and segments as the pass returns them;
     ``energy`` the sum of the pairs' energies as NumPy's ``sum`` gives it
-    (:func:`_numpy_sum`); and the list's state after the call (``rebuilt``: new pairs and
+    (:func:`booked_sum`); and the list's state after the call (``rebuilt``: new pairs and
     reference positions).
     """
     nn = rows.shape[0]
@@ -470,7 +470,7 @@ def _particle_slide_step(rows, seg, fx, fv, fm, px, pv, pm, reach, R, xi_tol, ce
     status, sl, sg, energy = _particle_slide_pass(
         pa, pb, px, pv, pm, s2, shifted, reach, R, xi_tol, fx, fv, cells, active, fixed,
         wall_p, wall_n, xn, vn, mn, seg, nrm, move_positions, local, pos)
-    return (-1, status, sl, sg, _numpy_sum(energy), rebuilt, pa, pb, xa0, xb0, r_build)
+    return (-1, status, sl, sg, booked_sum(energy), rebuilt, pa, pb, xa0, xb0, r_build)
 
 
 @numba.njit(cache=True)
@@ -497,10 +497,11 @@ def _verlet_candidates(xa, xb, radius, same, xa0, xb0, r_build, skin, pa, pb
 
 
 @numba.njit(cache=True)
-def _numpy_sum(a):  # pragma: no cover
-    """``a.sum()`` of a contiguous 1-D float64 array, bit for bit as NumPy adds: from its
-    identity 0.0, chunk by chunk of its buffer size (8192), each with
-    :func:`_pairwise_sum`."""
+def booked_sum(a):  # pragma: no cover
+    """Σ a of a contiguous 1-D float64 array as NumPy 1.x's ``a.sum()`` adds: from 0.0,
+    chunk by chunk of its buffer size (8192), each with :func:`_pairwise_sum` (NumPy ≥ 2.3
+    adds a long array in one pairwise pass, which differs in the last bits above 8192
+    terms). Both slide-line paths book their energy with it, so they agree on any NumPy."""
     res = 0.0
     for lo in range(0, a.shape[0], 8192):
         res += _pairwise_sum(a, lo, min(8192, a.shape[0] - lo))
@@ -1756,6 +1757,12 @@ def _cell_h(fe, c: IntArray, h_factor: float) -> Array:
                             fe.scene.mode)
 
 
+def _ghost_h(f: Array, mode) -> Array:
+    """Eq. (2) from :func:`_ghost_fields`' block, h₀ (ρ₀/ρ)^(1/ν), in NumPy's power (the bits
+    of :func:`_cell_h`)."""
+    return f[_GF_H0] * f[_GF_RATIO] ** (1.0 / NU[mode])
+
+
 def fe_ghosts(fe, cells: IntArray, h_factor: float):
     """Collective. This rank's ghost cells ``cells`` (from :class:`GhostSearch`) as ghost
     ("virtual") particles of all ranks (paper §3.3, ALGORITHM.md §5.1): the cell's mass,
@@ -1772,13 +1779,12 @@ def fe_ghosts(fe, cells: IntArray, h_factor: float):
         if not c.size:
             return None
         return _GhostSet.of_checked_arrays(
-            x=xg, v=vg, m=f[_GF_M], rho=f[_GF_RHO], h=f[_GF_H0] * f[_GF_RATIO] ** (1.0 / NU[
-                fe.scene.mode]), c=f[_GF_C], sdev=sg, p=f[_GF_P], q=f[_GF_Q], ids=c)
+            x=xg, v=vg, m=f[_GF_M], rho=f[_GF_RHO], h=_ghost_h(f, fe.scene.mode), c=f[_GF_C],
+            sdev=sg, p=f[_GF_P], q=f[_GF_Q], ids=c)
     data = None
     if c.size:
-        h = f[_GF_H0] * f[_GF_RATIO] ** (1.0 / NU[fe.scene.mode])  # as _cell_h
-        data = (xg, vg, f[_GF_M], f[_GF_RHO], h, f[_GF_C], sg, f[_GF_P], f[_GF_Q],
-                ghost_ids(fe.comm.rank, c))
+        data = (xg, vg, f[_GF_M], f[_GF_RHO], _ghost_h(f, fe.scene.mode), f[_GF_C], sg,
+                f[_GF_P], f[_GF_Q], ghost_ids(fe.comm.rank, c))
     parts = [p for p in allgather(fe.comm, data) if p is not None]
     if not parts:
         return None

@@ -11,7 +11,9 @@ import dataclasses
 import math
 import time
 from collections import defaultdict
+from collections.abc import Mapping
 from dataclasses import dataclass
+from types import MappingProxyType
 
 import numba
 import numpy as np
@@ -42,6 +44,7 @@ from .interface import (
     _particle_slide_step,
     active_counts,
     any_point_within,
+    booked_sum,
     contact_search_radius,
     fe_ghosts,
     find_contacts,
@@ -190,12 +193,14 @@ class StageTimers:
         stage.calls += calls
 
     @property
-    def seconds(self) -> dict[str, float]:
-        return {k: st.seconds for k, st in self._stages.items()}
+    def seconds(self) -> Mapping[str, float]:
+        """Seconds per stage so far (a read-only snapshot: book time with :meth:`add`)."""
+        return MappingProxyType({k: st.seconds for k, st in self._stages.items()})
 
     @property
-    def calls(self) -> dict[str, int]:
-        return {k: st.calls for k, st in self._stages.items()}
+    def calls(self) -> Mapping[str, int]:
+        """Calls per stage so far (a read-only snapshot)."""
+        return MappingProxyType({k: st.calls for k, st in self._stages.items()})
 
     def table(self, wall: float | None = None) -> str:
         """Stages by time. The share is of ``wall`` (the run's wall time, s) if given, else of
@@ -873,7 +878,7 @@ class Simulation:
                     status, sl, sg, energy = _particle_slide_kernel(
                         px, pv, P.m, reach, R, best_k, best_d, inside, self._wall_points,
                         self._wall_normals, nodes.x, nodes.v, nodes.m, seg, nrm, move)
-                    energy = float(energy.sum())
+                    energy = float(booked_sum(energy))
             if status == -3:  # no contact
                 return
             if status >= 0:  # a massless point: report it as slide_line_apply does

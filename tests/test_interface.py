@@ -484,11 +484,18 @@ def test_particle_slide_pass_equals_search_then_correction(seed, move_positions)
     assert np.array_equal(pv3, pv) and np.array_equal(vn3, vn) and np.array_equal(px3, px)
 
 
-def test_numpy_sum_is_numpy_sum_bit_for_bit():
-    """The compiled sum the one-rank slide step books its energy with is ``a.sum()`` to the
-    bit: every length through the pairwise blocks (< 8, ≤ 128, halves) and NumPy's buffer
-    chunks of 8192, mixed signs and magnitudes, signed zeros, empty."""
-    from fesph_fenicsx.interface import _numpy_sum
+def test_booked_sum_is_numpy_1x_sum_bit_for_bit():
+    """The compiled sum both slide-line paths book their energy with is NumPy's pairwise
+    ``a.sum()`` to the bit: every length through the pairwise blocks (< 8, ≤ 128, halves),
+    mixed signs and magnitudes, signed zeros, empty; above NumPy 1.x's buffer of 8192 terms,
+    that sum chunk by chunk (NumPy ≥ 2.3 sums a long array in one pass)."""
+    from fesph_fenicsx.interface import booked_sum
+
+    def numpy_1x_sum(a):
+        out = 0.0
+        for lo in range(0, a.size, 8192):
+            out += a[lo:lo + 8192].sum()
+        return out if a.size else a.sum()
 
     rng = np.random.default_rng(11)
     sizes = [*range(0, 300), 1000, 8191, 8192, 8193, 9000, 20000, 50000]
@@ -497,10 +504,12 @@ def test_numpy_sum_is_numpy_sum_bit_for_bit():
             a = rng.standard_normal(n) * np.exp(rng.uniform(-20.0, 20.0, n))
             if t == 0:
                 a = np.abs(a)  # energies are ≥ 0
-            want, got = a.sum(), _numpy_sum(a)
+            want, got = numpy_1x_sum(a), booked_sum(a)
             assert got == want and np.signbit(got) == np.signbit(want), (n, t)
+            if n <= 8192:
+                assert got == a.sum(), (n, t)
     for a in (np.array([-0.0]), np.full(9, -0.0), np.full(200, -0.0), np.zeros(0)):
-        assert _numpy_sum(a) == a.sum() and np.signbit(_numpy_sum(a)) == np.signbit(a.sum())
+        assert booked_sum(a) == a.sum() and np.signbit(booked_sum(a)) == np.signbit(a.sum())
 
 
 def _slide_scene(rng, nn=12, n=40):
