@@ -684,3 +684,28 @@ def test_conversion_negative_node_mass_stops_the_run(make_scene):
     sim._convert()
     with pytest.raises(InstabilityError, match="negative mass"):
         sim.step()
+
+
+def test_stage_timers_count_time_and_are_read_only():
+    """StageTimers: each stage adds its wall time and calls (reused stage objects), add()
+    books time measured elsewhere, the snapshots cannot be written into (a write that would
+    be lost raises), and the table lists every stage."""
+    import time
+
+    from fesph_fenicsx.solver import StageTimers
+
+    t = StageTimers()
+    for _ in range(3):
+        with t("a"):
+            time.sleep(0.002)
+    with t("b"):
+        pass
+    t.add("a", 0.5, calls=2)
+    assert t.calls == {"a": 5, "b": 1}
+    assert 0.5 + 3 * 0.002 <= t.seconds["a"] < 0.5 + 3 * 0.002 + 1.0
+    assert 0.0 <= t.seconds["b"] < t.seconds["a"]
+    with pytest.raises(TypeError):
+        t.seconds["a"] += 1.0
+    assert t.calls.get("never", 0) == 0
+    table = t.table()
+    assert table.index("\na ") < table.index("\nb ")  # by time, largest first
