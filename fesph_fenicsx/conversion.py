@@ -146,11 +146,8 @@ def sliding_surface_conversions(active, eps_p, conversion_strain, cells, x, flag
 def conversion_candidates(active, eps_p, conversion_strain):  # pragma: no cover
     """The active cells at or past their conversion strain, ascending: the compiled
     ``np.flatnonzero(active & (eps_p >= conversion_strain))`` (a NaN strain is not)."""
-    k = 0
-    for c in range(active.shape[0]):
-        if active[c] and eps_p[c] >= conversion_strain[c]:
-            k += 1
-    out = np.empty(k, dtype=np.int64)
+    out = np.empty(count_conversion_candidates(active, eps_p, conversion_strain),
+                   dtype=np.int64)
     k = 0
     for c in range(active.shape[0]):
         if active[c] and eps_p[c] >= conversion_strain[c]:

@@ -488,8 +488,18 @@ class FESolid:
                    ) -> tuple[Array, Array, Array, Array]:
         """One compiled pass: D and W at the mid-step geometry ½(x_old + x_new) (as
         :meth:`velocity_gradient`), tr D, and the cell areas at x_new (as :meth:`area`)."""
+        self._check_nodal("x_old", x_old)
+        self._check_nodal("x_new", x_new)
+        self._check_nodal("v", v)
         return _kinematics_kernel(_f64(x_old), _f64(x_new), _f64(v), self.cells,
                                   self.orientation, self.axisymmetric)
+
+    def _check_nodal(self, name: str, a) -> None:
+        """A nodal field handed to a compiled pass must have one row per node (the kernels
+        index it by node without bounds checks)."""
+        if np.shape(a) != (self.n_nodes, 2):
+            raise ValueError(f"FESolid: {name!r} must have shape ({self.n_nodes}, 2) (one row "
+                             f"per node), got {np.shape(a)}")
 
     def density_and_viscosity(self, x_new: Array, trD: Array, Cq: float, Cl: float
                               ) -> tuple[Array, Array]:
@@ -517,6 +527,7 @@ class FESolid:
         caller takes the separate stages, which report it). tr D is a buffer that the next
         call overwrites.
         """
+        self._check_nodal("x_old", x_old)
         n = self.n_cells
         buf = getattr(self, "_cell_buffers", None)
         if buf is None:
@@ -571,9 +582,12 @@ class FESolid:
     def nodes_of(self, cells_mask: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:
         """Collective. Nodes (owned and ghost) touched by a cell in the mask on any rank
         (one rank: the nodes of the cells, without the nodal sum)."""
+        if np.asarray(cells_mask).dtype != np.bool_:
+            raise ValueError(f"FESolid.nodes_of: 'cells_mask' must be a boolean mask of the "
+                             f"cells, got dtype {np.asarray(cells_mask).dtype}")
         if self.comm.size == 1:
             out = np.zeros(self.n_nodes, dtype=bool)
-            out[self.cells[np.asarray(cells_mask, dtype=bool)]] = True
+            out[self.cells[cells_mask]] = True
             return out
         return self.nodal_sum(np.repeat(cells_mask.astype(float)[:, None], 3, axis=1)) > 0.5
 

@@ -346,6 +346,13 @@ def test_update_cells_equals_the_separate_stages(fe):
     assert fe.update_cells(x_old, dt, Cq, Cl)[0] == 1 and unchanged()
     fe.x = x_bad
 
+    # A nodal field with the wrong number of rows is refused (the kernels do not check).
+    for call in (lambda: fe.update_cells(x_old[:-1], dt, Cq, Cl),
+                 lambda: fe.kinematics(x_old[:-1], fe.x, fe.v)):
+        with pytest.raises(ValueError, match="x_old"):
+            call()
+    assert unchanged()
+
     # A density past the Mie-Grueneisen limit (a cell squeezed to 1 % of its volume).
     fe.state = copy.deepcopy(start)
     fe.cell_mass = fe.cell_mass.copy()
