@@ -302,3 +302,29 @@ def test_stable_time_step_matches_numpy(fe):
     assert math.isnan(fe.stable_time_step(trD, 1.5, 0.06))
     fe.active[:] = False
     assert fe.stable_time_step(trD, 1.5, 0.06) == math.inf
+
+
+def test_numba_cache_is_dropped_when_any_source_changes(tmp_path):
+    """The package drops its cached kernels when any of its sources changed since the cache
+    was stamped (Numba itself only notices a change in the kernel's own file), and keeps
+    them otherwise."""
+    from fesph_fenicsx._numba_cache import drop_stale
+
+    (tmp_path / "a.py").write_text("x = 1\n")
+    (tmp_path / "b.py").write_text("y = 2\n")
+    cache = tmp_path / "__pycache__"
+    cache.mkdir()
+
+    def fill():
+        for name in ("b.f-1.py311.nbi", "b.f-1.py311.1.nbc"):
+            (cache / name).write_bytes(b"kernel")
+
+    fill()
+    assert drop_stale(tmp_path) is True  # no stamp yet: unknown sources
+    assert not list(cache.glob("*.nb?"))
+    fill()
+    assert drop_stale(tmp_path) is False  # unchanged sources keep the cache
+    assert len(list(cache.glob("*.nb?"))) == 2
+    (tmp_path / "a.py").write_text("x = 3\n")  # a change in another module than b's
+    assert drop_stale(tmp_path) is True
+    assert not list(cache.glob("*.nb?"))
