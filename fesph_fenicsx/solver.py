@@ -373,7 +373,8 @@ class Simulation:
         return flag if self.comm.size == 1 else bool(self.comm.allreduce(int(flag)))
 
     def _sum(self, value):
-        return self.comm.allreduce(value, op=MPI.SUM)
+        """Collective. ``value`` summed over the ranks (itself on one rank)."""
+        return value if self.comm.size == 1 else self.comm.allreduce(value, op=MPI.SUM)
 
     def _sum_counts(self, *counts: int) -> tuple[int, ...]:
         """Collective. Integer counts summed over the ranks (no collective on one rank)."""
