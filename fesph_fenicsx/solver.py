@@ -29,7 +29,7 @@ from .conversion import (
     lattice_particle_data,
     sliding_surface_conversions,
 )
-from .fe import FESolid
+from .fe import FESolid, _predict_velocity_kernel
 from .interface import (
     DEPTH_FRACTION_DEFAULT,
     XI_TOL_DEFAULT,
@@ -77,6 +77,10 @@ _ONE_CALL_SLIDE = True
 #: in one compiled call (:func:`_sph_predict_kernel`, :func:`_sph_update_kernel`) instead of
 #: ~10–20 small NumPy calls; tests switch it off to compare with the NumPy steps.
 _ONE_CALL_PARTICLES = True
+
+#: The FE nodes' predictor (v^{n+½} with the held components, walls, x^{n+1}) in one
+#: compiled call (:func:`_fe_predict_kernel`); tests switch it off to compare.
+_ONE_CALL_FE = True
 
 
 class InstabilityError(RuntimeError):
@@ -566,6 +570,18 @@ class Simulation:
     def _fe_predict(self, dt, dt_avg):
         """v^{n+½} = v^{n−½} + Δt̄ M⁻¹(−f_int), constraints, walls, x^{n+1} (kept aside)."""
         fe = self.fe
+        if _ONE_CALL_FE:
+            with self.timers("velocity"):  # the walls ("contact") included
+                v_old = fe.v
+                v, x_new, work = _fe_predict_kernel(
+                    fe.x, v_old, self.f, fe.inv_mass, float(dt), float(dt_avg), fe.fixed_flat,
+                    fe.node_active, fe.mass, int(fe.n_owned_nodes), self._wall_points,
+                    self._wall_normals, _NO_REACH)
+            self.booked["contact"] += work
+            self._x_old = fe.x
+            fe.v = v
+            fe.x = x_new
+            return v_old, v
         with self.timers("velocity"):
             v_old = fe.v
             v = fe.predict_velocity(self.f, dt_avg)
@@ -1100,6 +1116,22 @@ def _sph_predict_kernel(x, v, a, m, dt, dt_avg, reach, wall_p, wall_n, axi
             x[i, 0] *= -1.0
             v[i, 0] *= -1.0
     return v_old, work
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _fe_predict_kernel(x, v_old, f, inv_mass, dt, dt_avg, fixed_flat, node_active, mass,
+                       n_owned, wall_p, wall_n, no_reach):  # pragma: no cover
+    """:meth:`Simulation._fe_predict` in one pass: v^{n+½} (``fe._predict_velocity_kernel``),
+    the walls (:func:`~fesph_fenicsx.interface.wall_velocity_constraint`), x^{n+1} = xⁿ +
+    Δt v^{n+½} (new arrays). Returns (v^{n+½}, x^{n+1}, the work the walls take out of the
+    owned nodes, J); same operations and order as the separate steps."""
+    v = _predict_velocity_kernel(v_old, f, inv_mass, dt_avg, fixed_flat, node_active)
+    work = wall_velocity_constraint(x, v_old, v, mass, dt, no_reach, n_owned, wall_p, wall_n)
+    x_new = np.empty_like(x)
+    for i in range(x.shape[0]):
+        for c in range(2):
+            x_new[i, c] = x[i, c] + dt * v[i, c]
+    return v, x_new, work
 
 
 @numba.njit(cache=True, error_model="numpy")

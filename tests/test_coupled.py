@@ -709,3 +709,33 @@ def test_stage_timers_count_time_and_are_read_only():
     assert t.calls.get("never", 0) == 0
     table = t.table()
     assert table.index("\na ") < table.index("\nb ")  # by time, largest first
+
+
+def test_one_call_fe_predictor_equals_the_separate_steps(monkeypatch):
+    """The FE nodes' one-call predictor gives the separate steps' v^{n−½}, v^{n+½}, x^{n+1},
+    x_old and wall work bit for bit, with nodes driven into the floor (stopped on it), held
+    components (the axis), after conversions."""
+    import fesph_fenicsx.solver as solver
+
+    sim = Simulation(taylor_scene(MPI.COMM_SELF, 1), Settings(method="coupled"))
+    while sim.conversions == 0:
+        sim.step()
+        assert sim.n < 400, "no conversion in the first 400 steps"
+    fe = sim.fe
+    dt = sim.dt_prev
+    low = np.argsort(fe.x[:, 1])[:6]
+    sim.f[low, 1] = 1e3 * fe.mass[low] / dt  # a push down, into the floor, this step
+    start = (fe.x.copy(), fe.v.copy(), sim.f.copy(), dict(sim.booked))
+    out = []
+    for one_call in (True, False):
+        monkeypatch.setattr(solver, "_ONE_CALL_FE", one_call)
+        fe.x, fe.v, sim.f = start[0].copy(), start[1].copy(), start[2].copy()
+        sim.booked.clear()
+        sim.booked.update(start[3])
+        v_old, v = sim._fe_predict(dt, dt)
+        out.append((v_old.copy(), v.copy(), fe.x.copy(), fe.v.copy(), sim._x_old.copy(),
+                    sim.booked["contact"]))
+    for u, w in zip(*out):
+        assert np.array_equal(u, w)
+    assert out[0][5] > start[3].get("contact", 0.0)  # the floor took work
+    assert fe.fixed.any() and not out[0][1][fe.fixed].any()
