@@ -1704,6 +1704,25 @@ def _max_cell_h(area0, rho0, rho, active, h_factor, nu):  # pragma: no cover
     return out ** (1.0 / nu)
 
 
+@numba.njit(cache=True)
+def _node_means_into(x, v, cells, e, xg, vg, i):  # pragma: no cover
+    """Row i of a ghost's position and velocity: the means over cell e's nodes."""
+    a, b, d = cells[e, 0], cells[e, 1], cells[e, 2]
+    for j in range(2):
+        xg[i, j] = (x[a, j] + x[b, j] + x[d, j]) / 3.0
+        vg[i, j] = (v[a, j] + v[b, j] + v[d, j]) / 3.0
+
+
+@numba.njit(cache=True)
+def _ghost_node_means(x, v, cells, c):  # pragma: no cover
+    """Positions and velocities of the ghosts of cells ``c`` (node means)."""
+    xg = np.empty((c.shape[0], 2))
+    vg = np.empty((c.shape[0], 2))
+    for i in range(c.shape[0]):
+        _node_means_into(x, v, cells, c[i], xg, vg, i)
+    return xg, vg
+
+
 #: Rows of the scalar-field block that :func:`_ghost_fields` returns.
 _GF_M, _GF_RHO, _GF_C, _GF_P, _GF_Q, _GF_H0, _GF_RATIO = range(7)
 
@@ -1732,10 +1751,7 @@ def _ghost_fields(x, v, cells, cand, active, cell_mass, rho, p, q, sdev, rho0, c
         if not active[e]:
             continue
         c[i] = e
-        a, b, d = cells[e, 0], cells[e, 1], cells[e, 2]
-        for j in range(2):
-            xg[i, j] = (x[a, j] + x[b, j] + x[d, j]) / 3.0
-            vg[i, j] = (v[a, j] + v[b, j] + v[d, j]) / 3.0
+        _node_means_into(x, v, cells, e, xg, vg, i)
         f[0, i] = cell_mass[e]
         f[1, i] = rho[e]
         f[2, i] = bulk_sound_speed_point(rho[e], p[e], rho0[e], c0[e], s[e], gamma0[e])
@@ -1793,6 +1809,20 @@ def fe_ghosts(fe, cells: IntArray, h_factor: float):
     return _GhostSet.of_checked_arrays(x=cat[0], v=cat[1], m=cat[2], rho=cat[3], h=cat[4],
                                        c=cat[5], sdev=cat[6], p=cat[7], q=cat[8],
                                        ids=cat[9])
+
+
+def fe_ghosts_moved(fe, ghosts):
+    """One rank. The ghost set ``ghosts`` (:func:`fe_ghosts` of this rank's cells) at the
+    nodes' current positions and velocities: the caller knows that neither the cells' state
+    nor the set of cells changed since (the FE step between the force call of one time step
+    and the first rate call of the next only moves the nodes), so mass, density, stress,
+    sound speed and h are taken over and only the node means are new."""
+    if fe.comm.size != 1:
+        raise ValueError("fe_ghosts_moved: one rank only (ghosts are gathered under MPI)")
+    xg, vg = _ghost_node_means(fe.x, fe.v, fe.cells, ghosts.ids)
+    return _GhostSet.of_checked_arrays(x=xg, v=vg, m=ghosts.m, rho=ghosts.rho, h=ghosts.h,
+                                       c=ghosts.c, sdev=ghosts.sdev, p=ghosts.p, q=ghosts.q,
+                                       ids=ghosts.ids)
 
 
 def ghost_reaction(fe, ghosts, ghost_force: Array) -> Array:

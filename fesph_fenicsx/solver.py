@@ -47,6 +47,7 @@ from .interface import (
     booked_sum,
     contact_search_radius,
     fe_ghosts,
+    fe_ghosts_moved,
     find_contacts,
     ghost_reaction,
     owned_nodes_among,
@@ -81,6 +82,11 @@ _ONE_CALL_PARTICLES = True
 #: The FE nodes' predictor (v^{n+½} with the held components, walls, x^{n+1}) in one
 #: compiled call (:func:`_fe_predict_kernel`); tests switch it off to compare.
 _ONE_CALL_FE = True
+
+#: One rank: the first rate call of a step takes the ghosts' state (mass, density, stress,
+#: sound speed, h) from the force call of the step before when neither the cells nor their
+#: state changed in between (only the nodes moved); tests switch it off to compare.
+_REUSE_GHOST_STATE = True
 
 
 class InstabilityError(RuntimeError):
@@ -317,6 +323,8 @@ class Simulation:
         self._last_ghosts = None
         self.ghost_search = GhostSearch(skin=settings.sph.ghost_skin)
         self._ghost_conversions = -1
+        self._fe_updates = 0  # FE state updates so far
+        self._ghost_reuse = None  # (cells, (FE updates, conversions), ghosts) of a force call
         self._de_at_n = np.zeros(0)
         self.f = np.zeros_like(self.fe.x)
         self._forces()
@@ -485,7 +493,16 @@ class Simulation:
                         self.ghost_search.update(self.fe, P, h_factor,
                                                  self.settings.sph.support)
                         self._ghost_conversions = self.conversions
-                    gs = fe_ghosts(self.fe, self.ghost_search.cells, h_factor)
+                    cells = self.ghost_search.cells
+                    key = (self._fe_updates, self.conversions)
+                    prev = self._ghost_reuse
+                    if (_REUSE_GHOST_STATE and not for_momentum and prev is not None
+                            and prev[0] is cells and prev[1] == key):
+                        gs = fe_ghosts_moved(self.fe, prev[2])  # the same cells and state
+                    else:
+                        gs = fe_ghosts(self.fe, cells, h_factor)
+                    self._ghost_reuse = ((cells, key, gs) if for_momentum and gs is not None
+                                         and self.comm.size == 1 else None)
             self._last_ghosts = gs
             search = self.search if gs is not None or not self._coupled else self.search_plain
             try:
@@ -596,6 +613,7 @@ class Simulation:
     def _fe_update(self, dt) -> None:
         """Strain rate at the mid-step geometry, density, viscosity, constitutive update."""
         fe, s = self.fe, self.settings
+        self._fe_updates += 1  # (the ghosts' state is the cells' state: see _particle_rates)
         if not s.erode:
             with self.timers("constitutive"):  # strain rate included
                 status, self._trD = fe.update_cells(self._x_old, dt, s.Cq, s.Cl)

@@ -739,3 +739,44 @@ def test_one_call_fe_predictor_equals_the_separate_steps(monkeypatch):
         assert np.array_equal(u, w)
     assert out[0][5] > start[3].get("contact", 0.0)  # the floor took work
     assert fe.fixed.any() and not out[0][1][fe.fixed].any()
+
+
+def test_ghost_state_reuse_equals_fresh_ghosts(monkeypatch):
+    """The first rate call of a step takes the ghosts' state from the force call before it
+    (only the node means are new) and leaves the coupled Taylor run where fresh ghosts
+    leave it, bit for bit; and fe_ghosts_moved equals fe_ghosts field for field after the
+    nodes moved with the state unchanged."""
+    import fesph_fenicsx.solver as solver
+    from fesph_fenicsx.interface import fe_ghosts, fe_ghosts_moved
+
+    if MPI.COMM_WORLD.size > 1:  # one-rank path; two runs' partitions can differ
+        pytest.skip("the ghost-state reuse is the one-rank path")
+    out, reused = [], []
+    real = solver.fe_ghosts_moved
+    monkeypatch.setattr(solver, "fe_ghosts_moved",
+                        lambda fe, g: reused.append(1) or real(fe, g))
+    for reuse in (True, False):
+        monkeypatch.setattr(solver, "_REUSE_GHOST_STATE", reuse)
+        sim = Simulation(taylor_scene(MPI.COMM_WORLD, 1), Settings(method="coupled",
+                                                                    end_time=6e-6,
+                                                                    rest_fraction=None))
+        sim.run()
+        P = sim.particles
+        out.append(({k: b[:P.n].copy() for k, b in P._buf.items()}, sim.fe.x.copy(),
+                    sim.fe.v.copy(), sim.n, sim.conversions, dict(sim.booked_particles)))
+        if reuse:
+            assert len(reused) > sim.n // 2  # most steps took the state over
+    a, b = out
+    assert a[3:] == b[3:] and a[4] > 3
+    for k in a[0]:
+        assert np.array_equal(a[0][k], b[0][k]), k
+    assert np.array_equal(a[1], b[1]) and np.array_equal(a[2], b[2])
+
+    fe, hf = sim.fe, sim.settings.h_factor
+    g0 = fe_ghosts(fe, sim.ghost_search.cells, hf)
+    fe.x = fe.x + 1e-7 * fe.v
+    fe.v = 1.01 * fe.v
+    g1, g2 = fe_ghosts_moved(fe, g0), fe_ghosts(fe, sim.ghost_search.cells, hf)
+    for f in ("x", "v", "m", "rho", "h", "c", "sdev", "p", "q", "ids"):
+        assert np.array_equal(getattr(g1, f), getattr(g2, f)), f
+    assert not np.array_equal(g1.x, g0.x)
