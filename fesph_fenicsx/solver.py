@@ -20,6 +20,7 @@ import numpy as np
 from mpi4py import MPI
 
 from . import constitutive
+from .constitutive import _min_stable_step_kernel, all_finite, first_bad_point
 from .conversion import (
     H_FACTOR,
     allgather_particle_data,
@@ -29,7 +30,7 @@ from .conversion import (
     lattice_particle_data,
     sliding_surface_conversions,
 )
-from .fe import FESolid, _predict_velocity_kernel
+from .fe import FESolid, _predict_velocity_kernel, _stable_time_step_kernel
 from .interface import (
     DEPTH_FRACTION_DEFAULT,
     XI_TOL_DEFAULT,
@@ -82,6 +83,11 @@ _ONE_CALL_PARTICLES = True
 #: The FE nodes' predictor (v^{n+½} with the held components, walls, x^{n+1}) in one
 #: compiled call (:func:`_fe_predict_kernel`); tests switch it off to compare.
 _ONE_CALL_FE = True
+
+#: With particles, the time step's FE and particle limits and its health checks (a bad
+#: particle, non-finite forces) in one compiled call (:func:`_time_step_kernel`); tests
+#: switch it off to compare.
+_ONE_CALL_TIME_STEP = True
 
 #: One rank: the first rate call of a step takes the ghosts' state (mass, density, stress,
 #: sound speed, h) from the force call of the step before when neither the cells nor their
@@ -424,18 +430,30 @@ class Simulation:
         fe, s = self.fe, self.settings
         with self.timers("time_step"):
             dt_fe = dt_p = math.inf
-            if self._fe_on:  # (inf on a rank without active cells)
-                trD = getattr(self, "_trD", None)
-                dt_fe = fe.stable_time_step(np.zeros(fe.n_cells) if trD is None else trD,
-                                            s.Cq, s.Cl)
             P = self.particles
-            if P.n:
-                self._check_particles()
-                if self._pending_error is None:
-                    dt_p = constitutive.min_stable_step(P.rho, P.p, self._particle_par(),
-                                                        P.h, P.v, s.h_factor)
+            trD = getattr(self, "_trD", None)
+            if trD is None:
+                trD = np.zeros(fe.n_cells)
+            if _ONE_CALL_TIME_STEP and P.n and self._pending_error is None:
+                st, par, pp = fe.state, fe.par, self._particle_par()
+                dt_fe, dt_p, i, forces_ok = _time_step_kernel(
+                    self._fe_on, fe.x, fe.cells, fe.orientation, fe.active, st.rho, st.p,
+                    par.rho0, par.c0, par.s, par.gamma0, par.G, trD, float(s.Cq),
+                    float(s.Cl), P.x, P.v, P.rho, P.h, P.e, P.p, pp.rho0, pp.c0, pp.s,
+                    pp.gamma0, pp.G, float(s.h_factor), self.f)
+                if i >= 0:
+                    self._check_particles()  # names the particle
+            else:
+                if self._fe_on:  # (inf on a rank without active cells)
+                    dt_fe = fe.stable_time_step(trD, s.Cq, s.Cl)
+                if P.n:
+                    self._check_particles()
+                    if self._pending_error is None:
+                        dt_p = constitutive.min_stable_step(P.rho, P.p, self._particle_par(),
+                                                            P.h, P.v, s.h_factor)
+                forces_ok = constitutive.all_finite(self.f)
             dt_local = min(dt_fe, dt_p)
-            bad = (self._pending_error is not None or not constitutive.all_finite(self.f)
+            bad = (self._pending_error is not None or not forces_ok
                    or math.isnan(dt_local) or dt_local <= 0.0)
             out = np.array([dt_fe if math.isfinite(dt_fe) else 1e300,
                             dt_p if math.isfinite(dt_p) else 1e300, -float(bad)])
@@ -1134,6 +1152,26 @@ def _sph_predict_kernel(x, v, a, m, dt, dt_avg, reach, wall_p, wall_n, axi
             x[i, 0] *= -1.0
             v[i, 0] *= -1.0
     return v_old, work
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _time_step_kernel(fe_on, x, cells, orientation, active, rho, p, rho0, c0, s, gamma0, G, trD,
+                      Cq, Cl, px, pv, prho, ph, pe, pp, prho0, pc0, ps, pgamma0, pG, h_factor,
+                      f):  # pragma: no cover
+    """The stable steps and health checks of :meth:`Simulation._time_step` in one call: the
+    FE cells' limit (``fe._stable_time_step_kernel``, inf without FE), the first bad particle
+    (``constitutive.first_bad_point``, −1 if none; then no particle limit), the particles'
+    limit (``constitutive._min_stable_step_kernel``) and whether the forces are finite.
+    Returns (dt_fe, dt_particles, bad particle, forces finite)."""
+    dt_fe = np.inf
+    if fe_on:
+        dt_fe = _stable_time_step_kernel(x, cells, orientation, active, rho, p, rho0, c0, s,
+                                         gamma0, G, trD, Cq, Cl)
+    dt_p = np.inf
+    bad = first_bad_point(px, pv, prho, ph, pe)
+    if bad < 0:
+        dt_p = _min_stable_step_kernel(prho, pp, prho0, pc0, ps, pgamma0, pG, ph, h_factor, pv)
+    return dt_fe, dt_p, bad, all_finite(f)
 
 
 @numba.njit(cache=True, error_model="numpy")

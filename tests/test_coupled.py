@@ -780,3 +780,38 @@ def test_ghost_state_reuse_equals_fresh_ghosts(monkeypatch):
     for f in ("x", "v", "m", "rho", "h", "c", "sdev", "p", "q", "ids"):
         assert np.array_equal(getattr(g1, f), getattr(g2, f)), f
     assert not np.array_equal(g1.x, g0.x)
+
+
+def test_one_call_time_step_equals_the_separate_checks(monkeypatch):
+    """The time step's limits and health checks in one compiled call give the separate
+    calls' step, FE and particle limits bit for bit on a coupled run with particles, and stop
+    a run with the same message for a bad particle and for non-finite forces."""
+    import fesph_fenicsx.solver as solver
+    from fesph_fenicsx import InstabilityError
+
+    sim = Simulation(taylor_scene(MPI.COMM_SELF, 1), Settings(method="coupled"))
+    while sim.conversions < 3:
+        sim.step()
+        assert sim.n < 600, "fewer than 3 conversions in the first 600 steps"
+    P = sim.particles
+    snap = (P.rho.copy(), sim.f.copy())
+
+    def both(setup):
+        out = []
+        for one_call in (True, False):
+            monkeypatch.setattr(solver, "_ONE_CALL_TIME_STEP", one_call)
+            P.rho[:], sim.f[:] = snap
+            sim._pending_error = None
+            setup()
+            try:
+                out.append((sim._time_step(), dict(sim.dt_limits)))
+            except InstabilityError as err:
+                out.append(str(err))
+        assert out[0] == out[1], out
+        return out[0]
+
+    dt, limits = both(lambda: None)
+    assert 0.0 < dt < math.inf and math.isfinite(limits["fe"])
+    assert math.isfinite(limits["particles"])
+    assert "particle 1 " in both(lambda: P.rho.__setitem__(1, np.nan))
+    assert "non-finite internal force" in both(lambda: sim.f.__setitem__((4, 1), np.inf))
