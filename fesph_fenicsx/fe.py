@@ -174,22 +174,22 @@ def _stable_time_step_kernel(x, cells, orientation, active, rho, p, rho0, c0, s,
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _kinematics_cell(x_old, x_new, v, cells, orientation, axisymmetric, D, W, trD, area, k):
-    """Cell k of :func:`_kinematics_into`."""
-    i0, i1, i2 = cells[k, 0], cells[k, 1], cells[k, 2]
-    _cell_gradient(0.5 * (x_old[i0, 0] + x_new[i0, 0]), 0.5 * (x_old[i0, 1] + x_new[i0, 1]),
-                   0.5 * (x_old[i1, 0] + x_new[i1, 0]), 0.5 * (x_old[i1, 1] + x_new[i1, 1]),
-                   0.5 * (x_old[i2, 0] + x_new[i2, 0]), 0.5 * (x_old[i2, 1] + x_new[i2, 1]),
-                   v, i0, i1, i2, axisymmetric, D, W, k)
-    trD[k] = D[k, 0, 0] + D[k, 1, 1] + D[k, 2, 2]
-    area[k] = 0.5 * orientation[k] * _area2(x_new, cells, k)
+def _mid_nodes(x_old, x_new):
+    """½(x_old + x_new) per node (NumPy's operations)."""
+    out = np.empty_like(x_new)
+    for i in range(x_new.shape[0]):
+        for c in range(2):
+            out[i, c] = 0.5 * (x_old[i, c] + x_new[i, c])
+    return out
 
 
 @numba.njit(cache=True, error_model="numpy")
 def _kinematics_into(x_old, x_new, v, cells, orientation, axisymmetric, D, W, trD, area):
     """D, W at the mid-step geometry, tr D, and the areas at x_new, into buffers."""
+    _velocity_gradient_into(_mid_nodes(x_old, x_new), v, cells, axisymmetric, D, W)
     for k in range(cells.shape[0]):
-        _kinematics_cell(x_old, x_new, v, cells, orientation, axisymmetric, D, W, trD, area, k)
+        trD[k] = D[k, 0, 0] + D[k, 1, 1] + D[k, 2, 2]
+        area[k] = 0.5 * orientation[k] * _area2(x_new, cells, k)
 
 
 @numba.njit(cache=True, error_model="numpy")
@@ -265,11 +265,16 @@ def _cell_update_kernel(x_old, x_new, v, cells, orientation, axisymmetric, activ
     separate stages update them too, which touches nothing but that dead state; tr D is 0
     there). Returns 0; 1 if an active cell has inverted (area ratio ≤ 0), 2 if a density is
     past the EOS limit: then the state is unchanged."""
-    for k in range(cells.shape[0]):
+    x_mid = _mid_nodes(x_old, x_new)
+    for k in range(cells.shape[0]):  # _kinematics_into over the active cells
         if not active[k]:
             trD[k] = 0.0
             continue
-        _kinematics_cell(x_old, x_new, v, cells, orientation, axisymmetric, D, W, trD, area, k)
+        i0, i1, i2 = cells[k, 0], cells[k, 1], cells[k, 2]
+        _cell_gradient(x_mid[i0, 0], x_mid[i0, 1], x_mid[i1, 0], x_mid[i1, 1], x_mid[i2, 0],
+                       x_mid[i2, 1], v, i0, i1, i2, axisymmetric, D, W, k)
+        trD[k] = D[k, 0, 0] + D[k, 1, 1] + D[k, 2, 2]
+        area[k] = 0.5 * orientation[k] * _area2(x_new, cells, k)
         if area[k] / area0[k] <= 0.0:
             return 1
     for k in range(cells.shape[0]):
