@@ -184,10 +184,20 @@ def _mid_nodes(x_old, x_new):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _kinematics_into(x_old, x_new, v, cells, orientation, axisymmetric, D, W, trD, area):
-    """D, W at the mid-step geometry, tr D, and the areas at x_new, into buffers."""
-    _velocity_gradient_into(_mid_nodes(x_old, x_new), v, cells, axisymmetric, D, W)
+def _kinematics_into(x_old, x_new, v, cells, orientation, axisymmetric, D, W, trD, area, only):
+    """D, W at the mid-step geometry, tr D, and the areas at x_new, into buffers; of the cells
+    in the mask ``only`` (the others get tr D = 0 and keep D, W, area), or of all for a
+    length-0 mask. (The cell loop is written out: a per-cell helper was not inlined and
+    cost twice the pass.)"""
+    x_mid = _mid_nodes(x_old, x_new)
+    some = only.shape[0] > 0
     for k in range(cells.shape[0]):
+        if some and not only[k]:
+            trD[k] = 0.0
+            continue
+        i0, i1, i2 = cells[k, 0], cells[k, 1], cells[k, 2]
+        _cell_gradient(x_mid[i0, 0], x_mid[i0, 1], x_mid[i1, 0], x_mid[i1, 1], x_mid[i2, 0],
+                       x_mid[i2, 1], v, i0, i1, i2, axisymmetric, D, W, k)
         trD[k] = D[k, 0, 0] + D[k, 1, 1] + D[k, 2, 2]
         area[k] = 0.5 * orientation[k] * _area2(x_new, cells, k)
 
@@ -200,7 +210,8 @@ def _kinematics_kernel(x_old, x_new, v, cells, orientation, axisymmetric):
     W = np.empty((n, 3, 3))
     trD = np.empty(n)
     area = np.empty(n)
-    _kinematics_into(x_old, x_new, v, cells, orientation, axisymmetric, D, W, trD, area)
+    _kinematics_into(x_old, x_new, v, cells, orientation, axisymmetric, D, W, trD, area,
+                     _NO_MASK)
     return D, W, trD, area
 
 
@@ -265,25 +276,14 @@ def _cell_update_kernel(x_old, x_new, v, cells, orientation, axisymmetric, activ
     separate stages update them too, which touches nothing but that dead state; tr D is 0
     there). Returns 0; 1 if an active cell has inverted (area ratio ≤ 0), 2 if a density is
     past the EOS limit: then the state is unchanged."""
-    x_mid = _mid_nodes(x_old, x_new)
-    for k in range(cells.shape[0]):  # _kinematics_into over the active cells
-        if not active[k]:
-            trD[k] = 0.0
-            continue
-        i0, i1, i2 = cells[k, 0], cells[k, 1], cells[k, 2]
-        _cell_gradient(x_mid[i0, 0], x_mid[i0, 1], x_mid[i1, 0], x_mid[i1, 1], x_mid[i2, 0],
-                       x_mid[i2, 1], v, i0, i1, i2, axisymmetric, D, W, k)
-        trD[k] = D[k, 0, 0] + D[k, 1, 1] + D[k, 2, 2]
-        area[k] = 0.5 * orientation[k] * _area2(x_new, cells, k)
-        if area[k] / area0[k] <= 0.0:
-            return 1
+    _kinematics_into(x_old, x_new, v, cells, orientation, axisymmetric, D, W, trD, area,
+                     active)
     for k in range(cells.shape[0]):
-        if not active[k]:
-            rho_new[k] = rho[k]
-            q[k] = 0.0
-            continue
-        _density_viscosity_cell(x_new, cells, orientation, axisymmetric, cell_mass, rho, p,
-                                rho0, c0, s, gamma0, trD, Cq, Cl, rho_new, q, k)
+        if active[k] and area[k] / area0[k] <= 0.0:
+            return 1
+    # (tr D = 0 outside the FE system, so those cells get ρ kept and q = 0)
+    _density_viscosity_into(x_new, cells, orientation, axisymmetric, active, cell_mass, rho,
+                            p, rho0, c0, s, gamma0, trD, Cq, Cl, rho_new, q)
     if _update_kernel(rho, e, p, sdev, eps_p, q_state, rho_new, D, W, dt, q, no_failed, active,
                       rho0, c0, s, gamma0, G, Y0) >= 0:
         return 2
@@ -333,6 +333,7 @@ def _predict_velocity_kernel(v_old, f, inv_mass, dt_avg, fixed_flat, node_active
 
 
 _NO_FAILED = np.zeros(0, dtype=np.bool_)
+_NO_MASK = _NO_FAILED  # a length-0 mask: all cells
 
 
 def _f64(a) -> Array:
@@ -431,6 +432,9 @@ class FESolid:
             self._L = _dolfinx.form(integrand * dxq)
         self._fint_array = self._fint.x.array
         self._cell_rows = np.arange(self.n_cells, dtype=np.int64)
+        n = self.n_cells  # update_cells' D, W, tr D, area, ρⁿ⁺¹, q
+        self._cell_buffers = (np.empty((n, 3, 3)), np.empty((n, 3, 3)),
+                              *(np.empty(n) for _ in range(4)))
         self._packed = _dolfinx.packed_cell_coefficients(self._L, self._sig, self.sdof)
 
     # -- geometry ----------------------------------------------------------------------
@@ -533,12 +537,7 @@ class FESolid:
         call overwrites.
         """
         self._check_nodal("x_old", x_old)
-        n = self.n_cells
-        buf = getattr(self, "_cell_buffers", None)
-        if buf is None:
-            buf = self._cell_buffers = (np.empty((n, 3, 3)), np.empty((n, 3, 3)),
-                                        *(np.empty(n) for _ in range(4)))
-        D, W, trD, area, rho_new, q = buf
+        D, W, trD, area, rho_new, q = self._cell_buffers
         st, par = self.state, self.par
         status = _cell_update_kernel(
             _f64(x_old), _f64(self.x), _f64(self.v), self.cells, self.orientation,
