@@ -338,6 +338,7 @@ class Simulation:
         self.E0 = self.total_energy()
         self.KE0 = self.kinetic_energy()
         self._next_history = 0.0
+        self._rested = False  # run() found the body at rest
         self.history_interval = settings.history_interval or settings.end_time / 400.0
 
     def _all_cells_to_particles(self) -> None:
@@ -1116,16 +1117,28 @@ class Simulation:
         frac = self.settings.rest_fraction
         return frac is not None and self.kinetic_energy() < frac * self.KE0
 
-    def run(self, callback=None) -> None:
-        """Collective. Step until end_time, rest (KE below rest_fraction·KE₀) or max_steps."""
+    @property
+    def finished(self) -> bool:
+        """Whether :meth:`run` has nothing left to do: end_time or max_steps reached, or the
+        body found at rest."""
         s = self.settings
+        return self._rested or not (self.t < s.end_time * (1 - 1e-12) and self.n < s.max_steps)
+
+    def run(self, callback=None, until: float | None = None) -> bool:
+        """Collective. Step until end_time, rest (KE below rest_fraction·KE₀, looked at every
+        20 steps) or max_steps. With ``until`` (s) it also stops at the first step that
+        reaches that time, and a later call goes on: a run in pieces takes the same steps as
+        a run in one call. Returns :attr:`finished`."""
         check_every = 20
-        while self.t < s.end_time * (1 - 1e-12) and self.n < s.max_steps:
+        while not self.finished:
+            if until is not None and self.t >= until:
+                return False
             self.step()
             if callback is not None:
                 callback(self)
             if self.n % check_every == 0 and self.at_rest():
-                break
+                self._rested = True
+        return True
 
 
 _NO_RATES = np.zeros(0)

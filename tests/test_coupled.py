@@ -325,6 +325,28 @@ def test_taylor_coupled_paper_resolution():
     assert r["min_area"] > 0.0, r
 
 
+def test_run_in_pieces_takes_the_same_steps():
+    """run(until=...) stops at the first step that reaches the time and goes on from there:
+    a coupled Taylor run to rest in 1 µs pieces ends at the same step with the same bits as
+    a run in one call (the rest test still falls on every 20th step), and a finished run
+    takes no more steps."""
+    def make():
+        return Simulation(taylor_scene(MPI.COMM_WORLD, 1),
+                          Settings(method="coupled", rest_fraction=0.6))
+    whole = make()
+    assert whole.run() is True and whole.finished
+    pieces, calls = make(), 0
+    while not pieces.run(until=pieces.t + 1e-6):
+        calls += 1
+        assert pieces.t >= 1e-6 * calls * (1 - 1e-9)
+    assert calls > 5 and pieces.t < pieces.settings.end_time  # stopped at rest, in pieces
+    assert (pieces.n, pieces.t, pieces.particles.n) == (whole.n, whole.t, whole.particles.n)
+    assert np.array_equal(pieces.fe.x, whole.fe.x)
+    assert np.array_equal(pieces.particles.v, whole.particles.v)
+    n = pieces.n
+    assert pieces.run() is True and pieces.n == n
+
+
 def test_taylor_coupled_parallel_equals_serial():
     """Under mpirun the distributed coupled run equals a serial run of the same scene (each
     rank repeats it on COMM_SELF): L, D, W within 1 % and the particle count within 10 %.
