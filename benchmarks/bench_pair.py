@@ -6,8 +6,8 @@ scatters by ±15-30 %. Here the two runs of a round advance side by side instead
 turn to the same simulated time t = k·piece (``Simulation.run(until=...)``), so both see the
 machine of the same few milliseconds, and each method's wall is the sum of its pieces.
 
-    python3 benchmarks/bench_pair.py                      # coupled over sph, res 1 and 2
-    python3 benchmarks/bench_pair.py --res 1 --rounds 15 --piece 0.25e-6 1e-6 4e-6
+    python3 benchmarks/bench_pair.py                 # coupled over sph, res 1 and 2
+    python3 benchmarks/bench_pair.py --res 1 --rounds 9 --piece 1e-6
 
 Writes ``benchmarks/results_pair.md`` (and ``.json``).
 """
@@ -63,10 +63,13 @@ def main() -> None:
     p.add_argument("--methods", nargs=2, default=["coupled", "sph"],
                    help="the pair: the first one's wall over the second's")
     p.add_argument("--res", nargs="+", type=int, default=[1, 2])
-    p.add_argument("--rounds", type=int, default=9,
+    p.add_argument("--rounds", type=int, default=15,
                    help="rounds at resolution 1 (finer ones: a third, at least 3)")
-    p.add_argument("--piece", nargs="+", type=float, default=[0.5e-6],
-                   help="simulated time per piece, s (several: one set of rounds each)")
+    p.add_argument("--piece", nargs="+", type=float, default=[0.5e-6, 2e-6, 10e-6],
+                   help="simulated time per piece at resolution 1, s (several: one set of "
+                        "rounds each)")
+    p.add_argument("--piece-fine", nargs="+", type=float, default=[2e-6],
+                   help="the same at the finer resolutions, s")
     p.add_argument("--out", type=Path, default=HERE / "results_pair")
     args = p.parse_args()
     comm = MPI.COMM_WORLD
@@ -76,7 +79,7 @@ def main() -> None:
     results = []
     for res in args.res:
         rounds = args.rounds if res == 1 else max(3, args.rounds // 3)
-        for piece in args.piece:
+        for piece in (args.piece if res == 1 else args.piece_fine):
             rr = []
             for r in range(rounds):
                 rr.append(one_round(comm, methods, res, piece, flip=r % 2 == 1))
