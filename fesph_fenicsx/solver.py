@@ -1129,6 +1129,8 @@ class Simulation:
         20 steps) or max_steps. With ``until`` (s) it also stops at the first step that
         reaches that time, and a later call goes on: a run in pieces takes the same steps as
         a run in one call. Returns :attr:`finished`."""
+        if until is not None and math.isnan(until):
+            raise ValueError("Simulation.run: 'until' must be a time in s, got NaN")
         check_every = 20
         while not self.finished:
             if until is not None and self.t >= until:

@@ -358,6 +358,8 @@ def test_run_in_pieces_takes_the_same_steps():
                                    atol=1e-9 * float(np.abs(whole.particles.v).max()))
     n = pieces.n
     assert pieces.run() is True and pieces.n == n
+    with pytest.raises(ValueError, match="'until'"):
+        make().run(until=math.nan)
 
 
 def test_taylor_coupled_parallel_equals_serial():
