@@ -100,9 +100,40 @@ def scatter_forward(vec) -> None:
     vec.scatter_forward()
 
 
+def adjacency_int32(data: np.ndarray, offsets: np.ndarray):
+    """A DOLFINx AdjacencyList of int32 from CSR arrays."""
+    return dolfinx.cpp.graph.AdjacencyList_int32(np.ascontiguousarray(data, dtype=np.int32),
+                                                 np.ascontiguousarray(offsets, dtype=np.int32))
+
+
+def cell_partitioner(ghost_mode=None):
+    """The cell partitioner of the project's meshes: ``partition.band_partitioner`` (the
+    same split every time; DOLFINx's SCOTCH does not always split a mesh the same way)."""
+    from .partition import band_partitioner
+
+    if NEW_API:
+        mode = dolfinx.mesh.GhostMode.none if ghost_mode is None else ghost_mode
+        return dolfinx.mesh.create_cell_partitioner(band_partitioner, mode)
+    return dolfinx.mesh.create_cell_partitioner(band_partitioner)
+
+
 def model_to_mesh(model, comm, rank: int, gdim: int):
-    """Collective. (mesh, cell tags, facet tags) from a gmsh model that lives on ``rank``."""
-    out = dolfinx.io.gmshio.model_to_mesh(model, comm, rank, gdim=gdim)
+    """Collective. (mesh, cell tags, facet tags) from a gmsh model that lives on ``rank``,
+    partitioned by :func:`cell_partitioner`."""
+    if NEW_API:
+        out = dolfinx.io.gmshio.model_to_mesh(model, comm, rank, gdim=gdim,
+                                              partitioner=cell_partitioner())
+    else:  # 0.5's model_to_mesh takes no partitioner: hand one to its create_mesh
+        gmshio = dolfinx.io.gmshio
+        create = gmshio.create_mesh
+
+        def create_mesh(*args, **kwargs):
+            return create(*args, **kwargs, partitioner=cell_partitioner())
+        gmshio.create_mesh = create_mesh
+        try:
+            out = gmshio.model_to_mesh(model, comm, rank, gdim=gdim)
+        finally:
+            gmshio.create_mesh = create
     if hasattr(out, "mesh"):  # DOLFINx >= 0.10 returns a MeshData tuple
         return out.mesh, out.cell_tags, out.facet_tags
     return out[0], out[1], out[2]
@@ -122,11 +153,11 @@ def create_p1_mesh(comm, cells, x, cell: str = "triangle"):
         import basix.ufl
 
         domain = ufl.Mesh(basix.ufl.element("Lagrange", cell, 1, shape=(gdim,)))
-        partitioner = dolfinx.mesh.create_cell_partitioner(dolfinx.mesh.GhostMode.none)
-        return dolfinx.mesh.create_mesh(comm, cells, x, domain, partitioner=partitioner)
+        return dolfinx.mesh.create_mesh(comm, cells, x, domain, partitioner=cell_partitioner())
     domain = ufl.Mesh(ufl.VectorElement("Lagrange", getattr(ufl, cell), 1, dim=gdim))
     return dolfinx.mesh.create_mesh(comm, cells, x, domain,
-                                    ghost_mode=dolfinx.mesh.GhostMode.none)
+                                    ghost_mode=dolfinx.mesh.GhostMode.none,
+                                    partitioner=cell_partitioner())
 
 
 def form(expr):

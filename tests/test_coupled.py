@@ -327,18 +327,12 @@ def test_taylor_coupled_paper_resolution():
 
 def test_run_in_pieces_takes_the_same_steps():
     """run(until=...) stops at the first step that reaches the time and goes on from there:
-    a coupled Taylor run to rest in 1 µs pieces ends at the same step as a run in one call
-    (the rest test still falls on every 20th step), with the same bits serially, and a
-    finished run takes no more steps. Under MPI the two scenes may be partitioned
-    differently (the graph partitioner is not deterministic from one call to the next), so
-    there the sums over the ranks may differ in the last bits: 1e-12 relative."""
-    comm = MPI.COMM_WORLD
-
+    a coupled Taylor run to rest in 1 µs pieces ends at the same step with the same bits as
+    a run in one call (the rest test still falls on every 20th step; under MPI both scenes
+    are split alike, see test_partition.py), and a finished run takes no more steps."""
     def make():
-        return Simulation(taylor_scene(comm, 1), Settings(method="coupled", rest_fraction=0.6))
-
-    def node_sum(sim):  # Σ|x| over the owned nodes of all ranks
-        return global_sum(comm, float(np.abs(sim.fe.x[:sim.fe.n_owned_nodes]).sum()))
+        return Simulation(taylor_scene(MPI.COMM_WORLD, 1),
+                          Settings(method="coupled", rest_fraction=0.6))
     whole = make()
     assert whole.run() is True and whole.finished
     pieces, calls = make(), 0
@@ -346,16 +340,9 @@ def test_run_in_pieces_takes_the_same_steps():
         calls += 1
         assert pieces.t >= 1e-6 * calls * (1 - 1e-9)
     assert calls > 5 and pieces.t < pieces.settings.end_time  # stopped at rest, in pieces
-    assert (pieces.n, pieces.particles.n) == (whole.n, whole.particles.n)
-    if comm.size == 1:
-        assert pieces.t == whole.t
-        assert np.array_equal(pieces.fe.x, whole.fe.x)
-        assert np.array_equal(pieces.particles.v, whole.particles.v)
-    else:
-        assert pieces.t == pytest.approx(whole.t, rel=1e-12)
-        assert node_sum(pieces) == pytest.approx(node_sum(whole), rel=1e-12)
-        np.testing.assert_allclose(pieces.particles.v, whole.particles.v, rtol=1e-9,
-                                   atol=1e-9 * float(np.abs(whole.particles.v).max()))
+    assert (pieces.n, pieces.t, pieces.particles.n) == (whole.n, whole.t, whole.particles.n)
+    assert np.array_equal(pieces.fe.x, whole.fe.x)
+    assert np.array_equal(pieces.particles.v, whole.particles.v)
     n = pieces.n
     assert pieces.run() is True and pieces.n == n
     with pytest.raises(ValueError, match="'until'"):

@@ -470,7 +470,8 @@ def test_ghost_fields_match_the_numpy_reference():
         sim.step()
     fe, hf = sim.fe, sim.settings.h_factor
     st, par = fe.state, fe.par
-    cand = np.arange(fe.n_cells)[::3]
+    # every third cell and the first converted one (the partition decides which rank has it)
+    cand = np.union1d(np.arange(fe.n_cells)[::3], np.flatnonzero(~fe.active)[:1])
     c, xg, vg, sg, f = _ghost_fields(
         fe.x, fe.v, fe.cells, cand, fe.active, fe.cell_mass, st.rho, st.p, st.q, st.sdev,
         par.rho0, par.c0, par.s, par.gamma0, fe.area0, hf)
