@@ -108,7 +108,9 @@ def adjacency_int32(data: np.ndarray, offsets: np.ndarray):
 
 def cell_partitioner(ghost_mode=None):
     """The cell partitioner of the project's meshes: ``partition.band_partitioner`` (the
-    same split every time; DOLFINx's SCOTCH does not always split a mesh the same way)."""
+    same split every time; DOLFINx's SCOTCH does not always split a mesh the same way).
+    ``ghost_mode`` (default none) counts from DOLFINx 0.7 on; 0.5 takes the mode from
+    ``create_mesh`` (and asks the graph partitioner for ghosts whatever the mode)."""
     from .partition import band_partitioner
 
     if NEW_API:

@@ -48,24 +48,24 @@ def band_order(offsets, adj):  # pragma: no cover
     order = np.empty(n, dtype=np.int64)
     scratch = np.empty(n, dtype=np.int64)
     seen = np.zeros(n, dtype=np.bool_)
-    trial = np.zeros(n, dtype=np.bool_)
-    k = 0
+    trial = np.zeros(n, dtype=np.bool_)  # the first passes' marks: equal to ``seen``
+    k = 0                                 # between components (both passes mark the same set)
     for root in range(n):
         if seen[root]:
             continue
-        # first pass (on a copy of the marks) to find the far end of this component
-        trial[:] = seen
+        # first pass to find the far end of this component, then the order from there
         end = _bfs(offsets, adj, root, trial, scratch, 0)
         k = _bfs(offsets, adj, scratch[end - 1], seen, order, k)
     return order
 
 
 def band_parts(offsets: np.ndarray, adj: np.ndarray, nparts: int) -> np.ndarray:
-    """The part (0..nparts-1) of every node: :func:`band_order` cut into ``nparts`` runs
-    whose sizes differ by at most one (the first ones take the extra nodes)."""
+    """The part (0..nparts-1) of every node of a graph (CSR, neighbour lists in any order):
+    :func:`band_order` (of the lists sorted) cut into ``nparts`` runs whose sizes differ by
+    at most one (the first ones take the extra nodes)."""
     n = offsets.shape[0] - 1
-    order = band_order(np.ascontiguousarray(offsets, dtype=np.int64),
-                       np.ascontiguousarray(adj, dtype=np.int64))
+    offsets = np.ascontiguousarray(offsets, dtype=np.int64)
+    order = band_order(offsets, _sorted_rows(offsets, np.asarray(adj, dtype=np.int64)))
     size, extra = divmod(n, nparts)
     runs = np.repeat(np.arange(nparts), [size + (p < extra) for p in range(nparts)])
     parts = np.empty(n, dtype=np.int32)
@@ -114,7 +114,7 @@ def band_partitioner(comm, nparts: int, graph, ghosting: bool):
     first = int(np.sum(counts[:comm.rank]))
     rows = comm.allgather(np.diff(offsets))
     all_offsets = np.concatenate([[0], np.cumsum(np.concatenate(rows))]).astype(np.int64)
-    all_adj = _sorted_rows(all_offsets, np.concatenate(comm.allgather(adj)).astype(np.int64))
+    all_adj = np.concatenate(comm.allgather(adj)).astype(np.int64)
     parts = band_parts(all_offsets, all_adj, int(nparts))
     lo, hi = all_offsets[first], all_offsets[first + counts[comm.rank]]
     n = counts[comm.rank]

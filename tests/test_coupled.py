@@ -335,10 +335,13 @@ def test_run_in_pieces_takes_the_same_steps():
                           Settings(method="coupled", rest_fraction=0.6))
     whole = make()
     assert whole.run() is True and whole.finished
-    pieces, calls = make(), 0
-    while not pieces.run(until=pieces.t + 1e-6):
+    pieces, calls, times = make(), 0, [0.0]
+    while True:
+        until = pieces.t + 1e-6
+        if pieces.run(callback=lambda sim: times.append(sim.t), until=until):
+            break
         calls += 1
-        assert pieces.t >= 1e-6 * calls * (1 - 1e-9)
+        assert times[-2] < until <= times[-1]  # stopped at the first step that reached it
     assert calls > 5 and pieces.t < pieces.settings.end_time  # stopped at rest, in pieces
     assert (pieces.n, pieces.t, pieces.particles.n) == (whole.n, whole.t, whole.particles.n)
     assert np.array_equal(pieces.fe.x, whole.fe.x)

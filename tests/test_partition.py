@@ -56,17 +56,26 @@ def test_band_parts_cut_a_bar_across():
 
 
 def test_band_parts_take_components_in_turn():
-    """Two bodies (two components, the second with the smaller indices' partner numbered
-    first) are ordered component by component: every node placed once, parts balanced."""
-    o1, a1 = grid(3, 6)  # nodes 0..17
-    o2, a2 = grid(2, 5)  # nodes 18..27
-    offsets = np.concatenate([o1, o1[-1] + o2[1:]])
-    adj = np.concatenate([a1, a2 + 18])
+    """Two bodies whose cells are numbered interleaved (the dual graph has two components):
+    the order takes the component of node 0 whole, then the other, each node once, and the
+    parts are balanced; neighbour lists in any order give the same parts."""
+    o1, a1 = grid(3, 6)  # 18 nodes
+    o2, a2 = grid(2, 5)  # 10 nodes
+    label = np.concatenate([2 * np.arange(18)[:10], 20 + np.arange(8)])  # body 1
+    label = np.concatenate([label, 2 * np.arange(10) + 1])  # body 2: the odd ones below 20
+    edges = [(label[a], label[b]) for a in range(18) for b in a1[o1[a]:o1[a + 1]] if a < b]
+    edges += [(label[18 + a], label[18 + b]) for a in range(10) for b in a2[o2[a]:o2[a + 1]]
+              if a < b]
+    offsets, adj = csr(28, edges)
     order = band_order(offsets, adj)
     assert sorted(order.tolist()) == list(range(28))
-    assert set(order[:18].tolist()) == set(range(18))  # the first component first
+    assert set(order[:18].tolist()) == set(label[:18].tolist())  # node 0's body first
     parts = band_parts(offsets, adj, 2)
     assert np.bincount(parts).tolist() == [14, 14]
+    shuffled = adj.copy()
+    for k in range(28):
+        shuffled[offsets[k]:offsets[k + 1]] = adj[offsets[k]:offsets[k + 1]][::-1]
+    assert np.array_equal(band_parts(offsets, shuffled, 2), parts)
 
 
 def test_destinations_list_the_owner_then_the_ghost_ranks():
