@@ -106,16 +106,16 @@ def adjacency_int32(data: np.ndarray, offsets: np.ndarray):
                                                  np.ascontiguousarray(offsets, dtype=np.int32))
 
 
-def cell_partitioner(ghost_mode=None):
+def cell_partitioner():
     """The cell partitioner of the project's meshes: ``partition.band_partitioner`` (the
-    same split every time; DOLFINx's SCOTCH does not always split a mesh the same way).
-    ``ghost_mode`` (default none) counts from DOLFINx 0.7 on; 0.5 takes the mode from
-    ``create_mesh`` (and asks the graph partitioner for ghosts whatever the mode)."""
+    same split every time; DOLFINx's SCOTCH does not always split a mesh the same way),
+    unghosted from DOLFINx 0.7 on; 0.5 takes the ghost mode from ``create_mesh`` (and asks
+    the graph partitioner for ghosts whatever the mode)."""
     from .partition import band_partitioner
 
     if NEW_API:
-        mode = dolfinx.mesh.GhostMode.none if ghost_mode is None else ghost_mode
-        return dolfinx.mesh.create_cell_partitioner(band_partitioner, mode)
+        return dolfinx.mesh.create_cell_partitioner(band_partitioner,
+                                                    dolfinx.mesh.GhostMode.none)
     return dolfinx.mesh.create_cell_partitioner(band_partitioner)
 
 

@@ -714,7 +714,6 @@ class FESolid:
         return float((self.cell_mass * self.state.e * self.active).sum())
 
 
-
 @numba.njit(cache=True, error_model="numpy")
 def _lumped_mass_kernel(cells, share, active, n_nodes):  # pragma: no cover
     """One rank's :meth:`FESolid.update_mass` in one pass and with its bits: each node's

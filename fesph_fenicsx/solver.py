@@ -330,6 +330,7 @@ class Simulation:
         self.ghost_search = GhostSearch(skin=settings.sph.ghost_skin)
         self._ghost_conversions = -1
         self._fe_updates = 0  # FE state updates so far
+        self._trD = np.zeros(self.fe.n_cells)  # tr D of the last FE update (for the time step)
         self._ghost_reuse = None  # (cells, (FE updates, conversions), ghosts) of a force call
         self._de_at_n = np.zeros(0)
         self.f = np.zeros_like(self.fe.x)
@@ -432,9 +433,7 @@ class Simulation:
         with self.timers("time_step"):
             dt_fe = dt_p = math.inf
             P = self.particles
-            trD = getattr(self, "_trD", None)
-            if trD is None:
-                trD = np.zeros(fe.n_cells)
+            trD = self._trD
             if _ONE_CALL_TIME_STEP and P.n and self._pending_error is None:
                 st, par, pp = fe.state, fe.par, self._particle_par()
                 dt_fe, dt_p, i, forces_ok = _time_step_kernel(

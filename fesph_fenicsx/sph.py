@@ -806,18 +806,11 @@ def _grid_side(reach: Array) -> float:
 
 
 def _grid_fits(xe: Array, side: float) -> bool:
-    """Whether a cell grid of ``side`` over the points is dense enough to use: at most 32
-    cells per point (8 of twice the side, the largest reach), i.e. not a sparse cloud with
-    a far-flung particle. The cell count is estimated in floating point first, so a point
-    far enough away to overflow the grid's integer shape takes the tree too."""
-    if xe.shape[0] == 0 or not side > 0.0:
-        return False
-    span = xe.max(axis=0) - xe.min(axis=0)
-    limit = 32 * xe.shape[0] + 256
-    if (span[0] / side + 1.0) * (span[1] / side + 1.0) > 2.0 * limit:
-        return False
-    nx, ny = _grid_shape(xe, float(side))[:2]
-    return nx * ny <= limit
+    """Whether a cell grid of ``side`` over the (finite) points is dense enough to use: at
+    most 32 cells per point (8 of twice the side, the largest reach), i.e. not a sparse
+    cloud with a far-flung particle (compiled: :func:`_grid_fits_loop`; needs Numba, as the
+    grid does)."""
+    return bool(_grid_fits_loop(np.ascontiguousarray(xe, dtype=np.float64), float(side)))
 
 
 def _candidate_pairs(xe: Array, reach: Array, n: int, radius: float, rank: int = 0,
@@ -1306,6 +1299,23 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
         return int((x1 - x0) / side) + 1, int((y1 - y0) / side) + 1, x0, y0, side
 
     @_nb.njit(cache=True)
+    def _grid_fits_loop(xe, side):  # pragma: no cover
+        """:func:`_grid_fits`. The cell count is estimated in floating point first, so a
+        point far enough away to overflow the grid's integer shape takes the tree too."""
+        ne = xe.shape[0]
+        if ne == 0 or not side > 0.0:
+            return False
+        lo0, lo1, hi0, hi1 = xe[0, 0], xe[0, 1], xe[0, 0], xe[0, 1]
+        for b in range(ne):
+            lo0, hi0 = min(lo0, xe[b, 0]), max(hi0, xe[b, 0])
+            lo1, hi1 = min(lo1, xe[b, 1]), max(hi1, xe[b, 1])
+        limit = 32 * ne + 256
+        if ((hi0 - lo0) / side + 1.0) * ((hi1 - lo1) / side + 1.0) > 2.0 * limit:
+            return False
+        gx, gy = _grid_shape(xe, side)[:2]
+        return gx * gy <= limit
+
+    @_nb.njit(cache=True)
     def _bin_points(x, nx, ny, x0, y0, side):  # pragma: no cover
         """The points in the cells of a :func:`_grid_shape` grid (a counting sort): each
         point's column and row, and the members of cell c = col·ny + row, in index order,
@@ -1675,18 +1685,7 @@ try:  # Numba is optional: the NumPy backend gives the same numbers.
         for a in range(nmg):
             reach[n + nmr + ng + a] = reach_g[mg[a]]
         side = 0.5 * _max_nan(reach, 0, 0.0)  # _grid_side
-        # _grid_fits: a sparse cloud takes the tree at the rebuild
-        if not side > 0.0:
-            return fail
-        lo0, lo1, hi0, hi1 = xe[0, 0], xe[0, 1], xe[0, 0], xe[0, 1]
-        for b in range(ne):
-            lo0, hi0 = min(lo0, xe[b, 0]), max(hi0, xe[b, 0])
-            lo1, hi1 = min(lo1, xe[b, 1]), max(hi1, xe[b, 1])
-        limit = 32 * ne + 256
-        if ((hi0 - lo0) / side + 1.0) * ((hi1 - lo1) / side + 1.0) > 2.0 * limit:
-            return fail
-        gx, gy = _grid_shape(xe, side)[:2]
-        if gx * gy > limit:
+        if not _grid_fits_loop(xe, side):  # a sparse cloud takes the tree at the rebuild
             return fail
         # The old points' largest displacement now: a pair with a new point, left out now,
         # can close in by its new point's move since now plus the old point's; the new
