@@ -307,6 +307,16 @@ def _pressure_kernel(rho, e, rho0, c0, s, gamma0):  # pragma: no cover
     return out, -1
 
 
+@numba.njit(cache=True)
+def eq2_root(ratio: float, nu: float) -> float:  # pragma: no cover
+    """(ρ₀/ρ)^(1/ν) of eq. (2) with the bits of NumPy's ``ratio ** (1.0 / nu)``: NumPy takes
+    an exponent of 0.5 as a square root, and any other through the C library's pow, as the
+    compiled ``**`` does."""
+    if nu == 2.0:
+        return math.sqrt(ratio)
+    return ratio ** (1.0 / nu)
+
+
 @numba.njit(cache=True, error_model="numpy")
 def bulk_sound_speed_point(rho: float, p: float, rho0: float, c0: float, s: float,
                            gamma0: float) -> float:

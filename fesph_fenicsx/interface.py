@@ -52,7 +52,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.spatial import cKDTree
 
-from .constitutive import bulk_sound_speed_point
+from .constitutive import bulk_sound_speed_point, eq2_root
 from .sph import NU, _bin_points, _grid_shape, smoothing_length
 from .sph import GhostSet as _GhostSet
 
@@ -1571,14 +1571,14 @@ class GhostSearch:
     def update(self, fe, particles, h_factor: float, support: float) -> IntArray:
         """This rank's candidate cells, rebuilt if needed."""
         P = particles
-        if P.n == 0 or not fe.active.any():
-            self._n_particles = -1
-            self.cells = np.zeros(0, dtype=np.int64)
-            return self.cells
         n0 = self._n_particles
         known = (n0 > 0 and P.n >= n0
                  and (int(P.id[0]), int(P.id[n0 - 1])) == self._ids)  # old ones in front
-        if known:
+        if not known and (P.n == 0 or not fe.active.any()):
+            self._n_particles = -1
+            self.cells = np.zeros(0, dtype=np.int64)
+            return self.cells
+        if known:  # (without active cells the list empties: its cells are all inactive)
             if P.n > n0:
                 self._append(fe, P, n0)
             reach, all_active, fits = _ghost_list_test(
@@ -1724,18 +1724,17 @@ def _ghost_node_means(x, v, cells, c):  # pragma: no cover
 
 
 #: Rows of the scalar-field block that :func:`_ghost_fields` returns.
-_GF_M, _GF_RHO, _GF_C, _GF_P, _GF_Q, _GF_H0, _GF_RATIO = range(7)
+_GF_M, _GF_RHO, _GF_C, _GF_P, _GF_Q, _GF_H = range(6)
 
 
 @numba.njit(cache=True)
 def _ghost_fields(x, v, cells, cand, active, cell_mass, rho, p, q, sdev, rho0, c0, s,
-                  gamma0, area0, h_factor):  # pragma: no cover
+                  gamma0, area0, h_factor, nu):  # pragma: no cover
     """The active cells of ``cand`` (in that order) as ghost particles, in one pass: their
-    index, node-mean position and velocity, deviator, and a (7, k) block whose rows
+    index, node-mean position and velocity, deviator, and a (6, k) block whose rows
     (contiguous, see the ``_GF_*`` indices) are mass, density, bulk sound speed, p, q and
-    the two factors of eq. (2), h₀ = h_factor √A₀ and ρ₀/ρ (the power is the caller's, in
-    NumPy: see :func:`_cell_h`). Few arrays cross back into Python: each costs a
-    microsecond."""
+    h of eq. (2), h_factor √A₀ (ρ₀/ρ)^(1/ν) (the bits of :func:`_cell_h`). Few arrays cross
+    back into Python: each costs a microsecond."""
     k = 0
     for i in range(cand.shape[0]):
         if active[cand[i]]:
@@ -1744,7 +1743,7 @@ def _ghost_fields(x, v, cells, cand, active, cell_mass, rho, p, q, sdev, rho0, c
     xg = np.empty((k, 2))
     vg = np.empty((k, 2))
     sg = np.empty((k, 3, 3))
-    f = np.empty((7, k))
+    f = np.empty((6, k))
     i = 0
     for n in range(cand.shape[0]):
         e = cand[n]
@@ -1757,8 +1756,7 @@ def _ghost_fields(x, v, cells, cand, active, cell_mass, rho, p, q, sdev, rho0, c
         f[2, i] = bulk_sound_speed_point(rho[e], p[e], rho0[e], c0[e], s[e], gamma0[e])
         f[3, i] = p[e]
         f[4, i] = q[e]
-        f[5, i] = h_factor * np.sqrt(area0[e])
-        f[6, i] = rho0[e] / rho[e]
+        f[5, i] = h_factor * np.sqrt(area0[e]) * eq2_root(rho0[e] / rho[e], nu)
         for r in range(3):
             for t in range(3):
                 sg[i, r, t] = sdev[e, r, t]
@@ -1767,16 +1765,10 @@ def _ghost_fields(x, v, cells, cand, active, cell_mass, rho, p, q, sdev, rho0, c
 
 
 def _cell_h(fe, c: IntArray, h_factor: float) -> Array:
-    """h of cells ``c`` as ghosts: eq. (2) with h₀ = h_factor √A₀, in NumPy's power (LLVM's
-    differs in the last bit for some values); the reference of :func:`_max_cell_h`."""
+    """h of cells ``c`` as ghosts: eq. (2) with h₀ = h_factor √A₀, in NumPy; the reference of
+    :func:`_max_cell_h` and of the compiled ghost fields."""
     return smoothing_length(h_factor * np.sqrt(fe.area0[c]), fe.par.rho0[c], fe.state.rho[c],
                             fe.scene.mode)
-
-
-def _ghost_h(f: Array, mode) -> Array:
-    """Eq. (2) from :func:`_ghost_fields`' block, h₀ (ρ₀/ρ)^(1/ν), in NumPy's power (the bits
-    of :func:`_cell_h`)."""
-    return f[_GF_H0] * f[_GF_RATIO] ** (1.0 / NU[mode])
 
 
 def fe_ghosts(fe, cells: IntArray, h_factor: float):
@@ -1790,16 +1782,16 @@ def fe_ghosts(fe, cells: IntArray, h_factor: float):
     st, par = fe.state, fe.par
     c, xg, vg, sg, f = _ghost_fields(
         fe.x, fe.v, fe.cells, cells, fe.active, fe.cell_mass, st.rho, st.p, st.q, st.sdev,
-        par.rho0, par.c0, par.s, par.gamma0, fe.area0, float(h_factor))
+        par.rho0, par.c0, par.s, par.gamma0, fe.area0, float(h_factor), NU[fe.scene.mode])
     if fe.comm.size == 1:  # nothing to gather; rank 0's ids are the cell indices
         if not c.size:
             return None
         return _GhostSet.of_checked_arrays(
-            x=xg, v=vg, m=f[_GF_M], rho=f[_GF_RHO], h=_ghost_h(f, fe.scene.mode), c=f[_GF_C],
+            x=xg, v=vg, m=f[_GF_M], rho=f[_GF_RHO], h=f[_GF_H], c=f[_GF_C],
             sdev=sg, p=f[_GF_P], q=f[_GF_Q], ids=c)
     data = None
     if c.size:
-        data = (xg, vg, f[_GF_M], f[_GF_RHO], _ghost_h(f, fe.scene.mode), f[_GF_C], sg,
+        data = (xg, vg, f[_GF_M], f[_GF_RHO], f[_GF_H], f[_GF_C], sg,
                 f[_GF_P], f[_GF_Q], ghost_ids(fe.comm.rank, c))
     parts = [p for p in allgather(fe.comm, data) if p is not None]
     if not parts:

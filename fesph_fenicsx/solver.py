@@ -321,6 +321,7 @@ class Simulation:
                                             skin=settings.sph.skin, comm=self.comm)
         self.a_particles = np.zeros((0, 2))
         self._ppar: PointParameters | None = None
+        self._ppar_key: tuple[int, int] | None = None  # _particle_par() cache
         self._radius_key: tuple[int, int] | None = None  # particle_radius() cache
         if settings.method == "sph":
             with self.timers("setup"):
@@ -332,6 +333,7 @@ class Simulation:
         self._fe_updates = 0  # FE state updates so far
         self._trD = np.zeros(self.fe.n_cells)  # tr D of the last FE update (for the time step)
         self._ghost_reuse = None  # (cells, (FE updates, conversions), ghosts) of a force call
+        self._sound_key = (-1, -1)  # (step, particles) of the particles' sound speeds
         self._de_at_n = np.zeros(0)
         self.f = np.zeros_like(self.fe.x)
         self._forces()
@@ -455,9 +457,10 @@ class Simulation:
             dt_local = min(dt_fe, dt_p)
             bad = (self._pending_error is not None or not forces_ok
                    or math.isnan(dt_local) or dt_local <= 0.0)
-            out = np.array([dt_fe if math.isfinite(dt_fe) else 1e300,
-                            dt_p if math.isfinite(dt_p) else 1e300, -float(bad)])
+            out = (dt_fe if math.isfinite(dt_fe) else 1e300,
+                   dt_p if math.isfinite(dt_p) else 1e300, -float(bad))
             if self.comm.size > 1:
+                out = np.array(out)
                 self.comm.Allreduce(MPI.IN_PLACE, out, op=MPI.MIN)
         if out[2] < 0:
             self._raise_collective()
@@ -486,8 +489,10 @@ class Simulation:
 
     def _particle_par(self) -> PointParameters:
         P = self.particles
-        if self._ppar is None or len(self._ppar) != P.n:
+        key = (P.n, P.next_id)  # (the particles' materials change only with the set)
+        if self._ppar_key != key:
             self._ppar = PointParameters.gather(self.materials, P.mat)
+            self._ppar_key = key
         return self._ppar
 
     def _particle_rates(self, for_momentum: bool = False):
@@ -498,7 +503,13 @@ class Simulation:
         the ghosts' push is returned to the FE cells (see :meth:`_forces`)."""
         P = self.particles
         with self.timers("sph_rates"):
-            P.c = constitutive.bulk_sound_speed(P.rho, P.p, self._particle_par())
+            # The sound speed at (ρ, p): a step's first rate call sees the state of the last
+            # force call (the predictor and slide lines move particles, conversions come
+            # after this call), so its speeds stand.
+            key = (self.n, P.n)
+            if for_momentum or self._sound_key != key:
+                P.c = constitutive.bulk_sound_speed(P.rho, P.p, self._particle_par())
+                self._sound_key = key
             gs = None
             use_ghosts = self._coupled and self._fe_on and (
                 not for_momentum or self.settings.ghost_momentum)
@@ -686,24 +697,21 @@ class Simulation:
     def _sph_update(self, dt) -> None:
         """D and W from v^{n+½} at x^{n+1} (eq. 1), continuity, the shared constitutive
         update and eq. (2) for h. After the rates, one compiled call
-        (:func:`_sph_update_kernel`) and NumPy's power, unless ``_ONE_CALL_PARTICLES`` is
-        off or a particle is past the EOS limit (the NumPy steps then report it)."""
+        (:func:`_sph_update_kernel`), unless ``_ONE_CALL_PARTICLES`` is off or a particle is
+        past the EOS limit (the NumPy steps then report it)."""
         P = self.particles
         rates = self._particle_rates()
         if _ONE_CALL_PARTICLES:
             with self.timers("constitutive"):
                 par = self._particle_par()
                 pairwise = self.settings.sph_energy == "pairwise"
-                h = P.h  # receives ρ₀/ρ, the base of eq. (2)
                 status = _sph_update_kernel(
                     P.rho, P.e, P.p, P.sdev, P.eps_p, P.q, rates.D, rates.W, float(dt),
                     rates.de_dt if pairwise else rates.de_visc_dt,
                     self._de_at_n if pairwise else _NO_RATES, pairwise,
-                    par.rho0, par.c0, par.s, par.gamma0, par.G, par.Y0, P.rho0, h)
+                    par.rho0, par.c0, par.s, par.gamma0, par.G, par.Y0, P.rho0, P.h0,
+                    NU[self.mode], P.h)
                 if status == -1:
-                    # NumPy's power on purpose: the compiled pow differs in the last bit.
-                    h **= 1.0 / NU[self.mode]
-                    h *= P.h0
                     return
                 if status == -2:
                     raise AssertionError("unreachable: the update and the EOS disagree")
@@ -1206,13 +1214,13 @@ def _fe_predict_kernel(x, v_old, f, inv_mass, dt, dt_avg, fixed_flat, node_activ
 
 @numba.njit(cache=True, error_model="numpy")
 def _sph_update_kernel(rho, e, p, sdev, eps_p, q, D, W, dt, de, de_prev, pairwise, rho0, c0,
-                       s, gamma0, G, Y0, rho_ref, base):  # pragma: no cover
+                       s, gamma0, G, Y0, rho_ref, h0, nu, h):  # pragma: no cover
     """The constitutive part of :meth:`Simulation._sph_update` in one pass, in place on the
     particles' rows: ρⁿ⁺¹ = ρⁿ(1 − ½Δt tr D)/(1 + ½Δt tr D), the shared update
     (:func:`~fesph_fenicsx.constitutive._update_kernel`, q = 0), then the energy: pairwise,
     eⁿ⁺¹ = eⁿ + Δt ½(ė + ė_prev) (ė alone for the rows ``de_prev`` does not have) and
-    p(ρⁿ⁺¹, eⁿ⁺¹); else eⁿ⁺¹ += Δt ė (``de`` the viscous heating). ``base`` receives
-    ρ_ref/ρⁿ⁺¹, the base of eq. (2) (the power stays NumPy's). Same operations and order as
+    p(ρⁿ⁺¹, eⁿ⁺¹); else eⁿ⁺¹ += Δt ė (``de`` the viscous heating); and h = h₀ (ρ_ref/ρⁿ⁺¹)^(1/ν)
+    of eq. (2) (:func:`~fesph_fenicsx.constitutive.eq2_root`). Same operations and order as
     the NumPy steps.
 
     Returns:
@@ -1245,5 +1253,5 @@ def _sph_update_kernel(rho, e, p, sdev, eps_p, q, D, W, dt, de, de_prev, pairwis
         for i in range(n):
             e[i] = e[i] + dt * de[i]
     for i in range(n):
-        base[i] = rho_ref[i] / rho[i]
+        h[i] = constitutive.eq2_root(rho_ref[i] / rho[i], nu) * h0[i]
     return -1

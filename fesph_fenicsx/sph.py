@@ -189,7 +189,13 @@ _FIELDS: dict[str, tuple[tuple[int, ...], type, str]] = {
 
 def _field_property(name: str, doc: str) -> property:
     def getter(self: ParticleSet) -> np.ndarray:
-        return self._buf[name][: self.n]
+        # The views of the first n rows are made once per change of n or of the buffers
+        # (a copy of the set has buffers of its own): a solver step reads some 50 fields,
+        # and slicing anew cost 0.4 us a read.
+        if self._views_n is not self.n or self._views_of != id(self._buf):
+            self._views = {k: b[: self.n] for k, b in self._buf.items()}
+            self._views_n, self._views_of = self.n, id(self._buf)
+        return self._views[name]
 
     def setter(self: ParticleSet, value: npt.ArrayLike) -> None:
         self._buf[name][: self.n] = value
@@ -212,6 +218,9 @@ class ParticleSet:
     capacity: int = 0
     next_id: int = 0
     _buf: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
+    _views: dict[str, np.ndarray] = field(default_factory=dict, repr=False, compare=False)
+    _views_n: int | None = field(default=None, repr=False, compare=False)
+    _views_of: int = field(default=-1, repr=False, compare=False)  # id of their buffers
 
     def __post_init__(self) -> None:
         if not self._buf:
@@ -375,7 +384,8 @@ class GhostSet:
                 raise ValueError(f"GhostSet: field {name!r} must be > 0")
 
     def __len__(self) -> int:
-        return int(np.shape(self.x)[0])
+        x = self.x  # (an array but for sets made by hand: np.shape costs a microsecond)
+        return x.shape[0] if isinstance(x, np.ndarray) else int(np.shape(x)[0])
 
     @classmethod
     def of_checked_arrays(cls, **fields) -> GhostSet:

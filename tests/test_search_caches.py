@@ -460,10 +460,10 @@ def test_ghost_list_test_equals_its_numpy_composition():
 
 
 def test_ghost_fields_match_the_numpy_reference():
-    """The compiled ghost data (the active candidates, node means, bulk sound speed, stress)
-    equal their NumPy references on a deformed coupled Taylor mesh, fe_ghosts' h and ids
-    those of _cell_h and ghost_ids, and the largest ghost h (for the list's reach)
-    the NumPy h to a few ulps (it takes the power once, of the largest h^ν)."""
+    """The compiled ghost data (the active candidates, node means, bulk sound speed, stress,
+    h) equal their NumPy references (h: _cell_h) on a deformed coupled Taylor mesh,
+    fe_ghosts' h and ids those of _cell_h and ghost_ids, and the largest ghost h (for the
+    list's reach) the NumPy h to a few ulps (it takes the power once, of the largest h^ν)."""
     sim = Simulation(taylor_scene(MPI.COMM_WORLD, 1),
                      Settings(method="coupled", end_time=12e-6, rest_fraction=None))
     for _ in range(120):
@@ -474,11 +474,10 @@ def test_ghost_fields_match_the_numpy_reference():
     cand = np.union1d(np.arange(fe.n_cells)[::3], np.flatnonzero(~fe.active)[:1])
     c, xg, vg, sg, f = _ghost_fields(
         fe.x, fe.v, fe.cells, cand, fe.active, fe.cell_mass, st.rho, st.p, st.q, st.sdev,
-        par.rho0, par.c0, par.s, par.gamma0, fe.area0, hf)
+        par.rho0, par.c0, par.s, par.gamma0, fe.area0, hf, NU[fe.scene.mode])
     mg, rg, cg, pg, qg = f[:5]
     assert all(row.flags.c_contiguous for row in f)  # GhostSet fields are the rows
-    assert np.array_equal(f[5], hf * np.sqrt(fe.area0[c]))
-    assert np.array_equal(f[6], par.rho0[c] / st.rho[c])
+    assert np.array_equal(f[5], _cell_h(fe, c, hf))  # NumPy's eq. (2), to the bit
     assert np.array_equal(c, cand[fe.active[cand]])
     assert c.size > 0  # and on some rank some candidates were left out:
     assert sim.comm.allreduce(int((~fe.active[cand]).any())) > 0
