@@ -20,7 +20,12 @@ import numpy as np
 from mpi4py import MPI
 
 from . import constitutive
-from .constitutive import _min_stable_step_kernel, all_finite, first_bad_point
+from .constitutive import (
+    _bulk_sound_speed_kernel,
+    _min_stable_step_kernel,
+    all_finite,
+    first_bad_point,
+)
 from .conversion import (
     H_FACTOR,
     allgather_particle_data,
@@ -32,6 +37,7 @@ from .conversion import (
 )
 from .fe import FESolid, _predict_velocity_kernel, _stable_time_step_kernel
 from .interface import (
+    _GHOST_CELL_BITS,
     DEPTH_FRACTION_DEFAULT,
     XI_TOL_DEFAULT,
     BoundaryTracker,
@@ -39,6 +45,8 @@ from .interface import (
     NodeExchange,
     VerletPairs,
     _check_masses,
+    _ghost_fields,
+    _ghost_reaction_kernel,
     _one_rank_surface,
     _particle_contacts,
     _particle_slide_kernel,
@@ -62,7 +70,17 @@ from .interface import (
 )
 from .materials import PointParameters
 from .scene import Scene
-from .sph import NU, NeighbourSearch, ParticleSet, SPHOptions, compute_rates
+from .sph import (
+    HAVE_NUMBA,
+    NU,
+    GhostSet,
+    NeighbourSearch,
+    ParticleSet,
+    SPHOptions,
+    _needs_build_loop,
+    _rates_loop,
+    compute_rates,
+)
 
 METHODS = ("fe", "sph", "coupled")
 _NO_REACH = np.zeros(0)
@@ -93,6 +111,12 @@ _ONE_CALL_TIME_STEP = True
 #: sound speed, h) from the force call of the step before when neither the cells nor their
 #: state changed in between (only the nodes moved); tests switch it off to compare.
 _REUSE_GHOST_STATE = True
+
+#: One rank, coupled: the force call at the end of a step (sound speeds, the ghosts' fields,
+#: the neighbour list's reuse test, the rates and the ghosts' reaction on the FE nodes) in
+#: one compiled call (:func:`_force_rates_kernel`) when the ghost cells are those of the
+#: step's first rate call; tests switch it off to compare.
+_ONE_CALL_FORCES = True
 
 
 class InstabilityError(RuntimeError):
@@ -601,17 +625,65 @@ class Simulation:
         coupled method the ghosts' push on the particles goes back to the FE cells."""
         external = None
         if self.particles.n:
-            rates = self._particle_rates(for_momentum=True)
-            self.a_particles = rates.dv_dt
-            self._de_at_n = rates.de_dt  # the energy rate that pairs with aⁿ (at xⁿ, σⁿ)
-            gs = self._last_ghosts
-            if gs is not None and self.settings.ghost_momentum:
-                with self.timers("ghosts"):
-                    external = ghost_reaction(self.fe, gs, rates.ghost_force[:len(gs)])
+            external = self._forces_one_call() if _ONE_CALL_FORCES else None
+            if external is None:
+                rates = self._particle_rates(for_momentum=True)
+                self.a_particles = rates.dv_dt
+                self._de_at_n = rates.de_dt  # the energy rate that pairs with aⁿ (xⁿ, σⁿ)
+                gs = self._last_ghosts
+                if gs is not None and self.settings.ghost_momentum:
+                    with self.timers("ghosts"):
+                        external = ghost_reaction(self.fe, gs, rates.ghost_force[:len(gs)])
         if self._fe_on:
             with self.timers("force"):
                 self.fe.set_geometry()
                 self.f = self.fe.internal_force(external)
+
+    def _forces_one_call(self):
+        """The particles' part of :meth:`_forces` in one compiled call
+        (:func:`_force_rates_kernel`: the same kernels in the same order as
+        :meth:`_particle_rates`, :func:`~fesph_fenicsx.interface.fe_ghosts`,
+        :func:`~fesph_fenicsx.sph.compute_rates` and
+        :func:`~fesph_fenicsx.interface.ghost_reaction`, so the same bits), on one rank in the
+        coupled method when the ghost cells are those of the step's first rate call (no
+        conversion since) and its neighbour list stands. Returns the ghosts' reaction on the
+        FE nodes (N), or None where it does not apply (then nothing was changed but the
+        particles' sound speeds, to the values the separate stages give them)."""
+        s, P, fe, search = self.settings, self.particles, self.fe, self.search
+        opt = s.sph
+        ids_before = search._ghost_ids
+        if not (self.comm.size == 1 and self._coupled and self._fe_on and s.ghost_momentum
+                and self._ghost_conversions == self.conversions and ids_before is not None
+                and search._key is not None and search._key[:2] == (self.mode, P.n)
+                and opt.backend == "numba" and HAVE_NUMBA and not opt.artificial_stress > 0.0
+                and self.ghost_search.cells.size):
+            return None
+        with self.timers("sph_rates"):
+            st, par, pp = fe.state, fe.par, self._particle_par()
+            out = _force_rates_kernel(
+                fe.x, fe.v, fe.cells, self.ghost_search.cells, fe.active, fe.cell_mass, st.rho,
+                st.p, st.q, st.sdev, par.rho0, par.c0, par.s, par.gamma0, fe.area0,
+                float(s.h_factor), NU[self.mode], ids_before, P.x, P.v, P.h, P.m, P.rho, P.c,
+                P.sdev, P.p, P.q, pp.rho0, pp.c0, pp.s, pp.gamma0, search._x_real0,
+                search._reach_real, search._x_ghost0, search._reach_ghost, search.radius,
+                search.mirror_real, search.mirror_ghost, self.mode == "axisymmetric",
+                float(opt.r_min_factor), search.pairs_i, search.pairs_j, float(opt.support),
+                float(opt.alpha), float(opt.beta), float(opt.eps_visc),
+                opt.momentum_form == "corrected", float(opt.axis_blend), float(opt.cond_tol),
+                _GHOST_CELL_BITS, fe.n_nodes)
+            self._sound_key = (self.n, P.n)  # (written whether or not the rest applies)
+            if not out[0]:
+                return None
+            search.n_calls += 1
+            _, dv, de, ids, xg, vg, sg, f, external = out
+            gs = GhostSet.of_checked_arrays(x=xg, v=vg, m=f[0], rho=f[1], h=f[5], c=f[2],
+                                            sdev=sg, p=f[3], q=f[4], ids=ids)
+        self.a_particles = dv
+        self._de_at_n = de  # the energy rate that pairs with aⁿ (at xⁿ, σⁿ)
+        self._last_ghosts = gs
+        self._ghost_reuse = (self.ghost_search.cells, (self._fe_updates, self.conversions),
+                             gs)
+        return external
 
     def _fe_predict(self, dt, dt_avg):
         """v^{n+½} = v^{n−½} + Δt̄ M⁻¹(−f_int), constraints, walls, x^{n+1} (kept aside)."""
@@ -1194,6 +1266,47 @@ def _time_step_kernel(fe_on, x, cells, orientation, active, rho, p, rho0, c0, s,
     if bad < 0:
         dt_p = _min_stable_step_kernel(prho, pp, prho0, pc0, ps, pgamma0, pG, ph, h_factor, pv)
     return dt_fe, dt_p, bad, all_finite(f)
+
+
+@numba.njit(cache=True)
+def _force_rates_kernel(x, v, cells, cand, active, cell_mass, rho, p, q, sdev, rho0, c0, s,
+                        gamma0, area0, h_factor, nu, ids_before, px, pv, ph, pm, prho, pc,
+                        psdev, pp, pq, prho0, pc0, ps, pgamma0, xr0, reach_r, xg0, reach_g,
+                        radius, mirror_real, mirror_ghost, axi, r_min_factor, pi, pj, kappa,
+                        alpha, beta, eps, corrected, axis_blend, cond_tol, bits,
+                        n_nodes):  # pragma: no cover
+    """:meth:`Simulation._forces_one_call`: the particles' sound speeds into ``pc``
+    (``constitutive._bulk_sound_speed_kernel``), the ghosts of the cells ``cand``
+    (``interface._ghost_fields``); if they are the ghosts ``ids_before`` of the neighbour
+    list and it stands (``sph._needs_build_loop``), the rates (``sph._rates_loop``) and the
+    ghosts' reaction on the nodes (``interface._ghost_reaction_kernel``, one rank: the ids
+    are the cells). Returns (applied, dv/dt, de/dt, ghost ids, positions, velocities,
+    deviators, the (6, k) field block, the nodal reaction); with applied False the rest is
+    empty."""
+    c = _bulk_sound_speed_kernel(prho, pp, prho0, pc0, ps, pgamma0)
+    for i in range(c.shape[0]):
+        pc[i] = c[i]
+    ids, xg, vg, sg, f = _ghost_fields(x, v, cells, cand, active, cell_mass, rho, p, q, sdev,
+                                       rho0, c0, s, gamma0, area0, h_factor, nu)
+    ng = ids.shape[0]
+    same = ng > 0 and ng == ids_before.shape[0]
+    if same:
+        for k in range(ng):
+            if ids[k] != ids_before[k]:
+                same = False
+                break
+    if not same or _needs_build_loop(px, xr0, ph, reach_r, xg, xg0, f[5], reach_g, kappa,
+                                     radius):
+        return (False, np.empty((0, 2)), np.empty(0), ids, xg, vg, sg, f,
+                np.empty((0, 2)))
+    out = _rates_loop(px, pv, ph, pm, prho, pc, psdev, pp, pq, xg, vg, f[5], f[0], f[1], f[2],
+                      sg, f[3], f[4], mirror_real, mirror_ghost, axi, r_min_factor, pi, pj,
+                      kappa, alpha, beta, eps, corrected, pm, axis_blend, cond_tol)
+    dv, de, ghost_force = out[4], out[5], out[8]
+    external = np.zeros((n_nodes, 2))
+    _ghost_reaction_kernel(ids, 0, bits, cells, np.ascontiguousarray(ghost_force[:ng]),
+                           external)
+    return True, dv, de, ids, xg, vg, sg, f, external
 
 
 @numba.njit(cache=True, error_model="numpy")

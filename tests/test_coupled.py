@@ -809,6 +809,47 @@ def test_ghost_state_reuse_equals_fresh_ghosts(monkeypatch):
     assert not np.array_equal(g1.x, g0.x)
 
 
+def test_one_call_force_rates_equal_the_separate_stages(monkeypatch):
+    """The force call in one compiled call (sound speeds, ghost fields, the neighbour list's
+    reuse test, rates, the ghosts' reaction) leaves the coupled Taylor run where the
+    separate stages leave it, bit for bit: every particle field, the FE nodes and forces,
+    the booked energies and the neighbour list's builds; most force calls took it, and the
+    steps with a conversion (new ghost cells) did not."""
+    import fesph_fenicsx.solver as solver
+
+    if MPI.COMM_WORLD.size > 1:  # one-rank path; two runs' partitions can differ
+        pytest.skip("the one-call force path is the one-rank path")
+    out, taken = [], []
+    real = solver.Simulation._forces_one_call
+
+    def counted(self):
+        res = real(self)
+        taken.append(res is not None)
+        return res
+
+    monkeypatch.setattr(solver.Simulation, "_forces_one_call", counted)
+    for one_call in (True, False):
+        monkeypatch.setattr(solver, "_ONE_CALL_FORCES", one_call)
+        sim = Simulation(taylor_scene(MPI.COMM_WORLD, 1), Settings(method="coupled",
+                                                                    end_time=8e-6,
+                                                                    rest_fraction=None))
+        sim.run()
+        P = sim.particles
+        out.append(({k: b[:P.n].copy() for k, b in P._buf.items()}, sim.fe.x.copy(),
+                    sim.fe.v.copy(), sim.f.copy(), sim.a_particles.copy(),
+                    (sim.n, sim.conversions, dict(sim.booked_particles),
+                     sim.search.n_builds, sim.search.n_extends)))
+        if one_call:  # (each force call with particles asks)
+            assert len(taken) > 100 and sum(taken) > 0.6 * len(taken), taken
+            assert len(taken) - sum(taken) >= sim.conversions, taken
+    a, b = out
+    assert a[5] == b[5] and a[5][1] > 3
+    for k in a[0]:
+        assert np.array_equal(a[0][k], b[0][k]), k
+    for u, w in zip(a[1:5], b[1:5]):
+        assert np.array_equal(u, w)
+
+
 def test_one_call_time_step_equals_the_separate_checks(monkeypatch):
     """The time step's limits and health checks in one compiled call give the separate
     calls' step, FE and particle limits bit for bit on a coupled run with particles, and stop
