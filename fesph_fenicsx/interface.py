@@ -1604,6 +1604,17 @@ class GhostSearch:
         self.n_builds += 1
         return self.cells
 
+    def list_test_state(self, particles):
+        """The reference state of the reuse test of :meth:`update` (particle and node
+        positions at the build, d_ext, R), or None when the next :meth:`update` would not
+        be that test alone: the list does not know these particles, or some were
+        appended since. For a caller that runs the test itself in a compiled call
+        (``_ghost_list_test``) and keeps the list where it holds."""
+        P, n0 = particles, self._n_particles
+        if not (n0 > 0 and P.n == n0 and (int(P.id[0]), int(P.id[n0 - 1])) == self._ids):
+            return None
+        return self._xp0, self._xn0, self._d_ext, self._radius
+
     def _append(self, fe, P, n0: int) -> None:
         """Particles n0.. were appended: add the active cells within R of them (and drop
         the cells that left, as :meth:`update` would next), in one compiled call

@@ -46,6 +46,8 @@ from .interface import (
     VerletPairs,
     _check_masses,
     _ghost_fields,
+    _ghost_list_test,
+    _ghost_node_means,
     _ghost_reaction_kernel,
     _one_rank_surface,
     _particle_contacts,
@@ -111,6 +113,12 @@ _ONE_CALL_TIME_STEP = True
 #: sound speed, h) from the force call of the step before when neither the cells nor their
 #: state changed in between (only the nodes moved); tests switch it off to compare.
 _REUSE_GHOST_STATE = True
+
+#: One rank, coupled: a step's first rate call and the particles' update after it (the
+#: ghost list's reuse test, the ghosts' node means, the neighbour list's reuse test, the
+#: rates, :func:`_sph_update_kernel`) in one compiled call (:func:`_rate_update_kernel`)
+#: when both lists stand and the ghosts' state is the force call's; tests switch it off.
+_ONE_CALL_RATE_UPDATE = True
 
 #: One rank, coupled: the force call at the end of a step (sound speeds, the ghosts' fields,
 #: the neighbour list's reuse test, the rates and the ghosts' reaction on the FE nodes) in
@@ -639,6 +647,55 @@ class Simulation:
                 self.fe.set_geometry()
                 self.f = self.fe.internal_force(external)
 
+    def _rate_update_one_call(self, dt: float) -> bool:
+        """The first rate call of a step and the particles' update after it in one compiled
+        call (:func:`_rate_update_kernel`: the same kernels in the same order as
+        :meth:`_particle_rates` with the ghost state of the force call before and
+        :func:`_sph_update_kernel`, so the same bits), on one rank in the coupled method when
+        the ghost list and the neighbour list both stand and the ghosts' state is that of
+        the force call before (only the nodes moved). Returns whether it applied; if not,
+        nothing was changed."""
+        s, P, fe, search, gsearch = (self.settings, self.particles, self.fe, self.search,
+                                     self.ghost_search)
+        opt = s.sph
+        prev = self._ghost_reuse
+        if not (self.comm.size == 1 and self._coupled and self._fe_on and _REUSE_GHOST_STATE
+                and prev is not None and prev[0] is gsearch.cells
+                and prev[1] == (self._fe_updates, self.conversions)
+                and self._sound_key == (self.n, P.n) and search._ghost_ids is not None
+                and search._key is not None and search._key[:2] == (self.mode, P.n)
+                and opt.backend == "numba" and HAVE_NUMBA
+                and not opt.artificial_stress > 0.0):
+            return False
+        ref = gsearch.list_test_state(P)
+        if ref is None:
+            return False
+        g = prev[2]
+        with self.timers("sph_rates"):
+            st, pp = fe.state, self._particle_par()
+            pairwise = s.sph_energy == "pairwise"
+            out = _rate_update_kernel(
+                gsearch.cells, fe.active, fe.area0, fe.par.rho0, st.rho, float(s.h_factor),
+                NU[self.mode], float(opt.support), *ref, fe.x, fe.v, fe.cells, g.ids, g.h, g.m,
+                g.rho, g.c, g.sdev, g.p, g.q, search._ghost_ids, P.x, P.v, P.h, P.m, P.rho,
+                P.c, P.sdev, P.p, P.q, P.e, P.eps_p, P.rho0, P.h0, search._x_real0,
+                search._reach_real, search._x_ghost0, search._reach_ghost, search.radius,
+                search.mirror_real, search.mirror_ghost, self.mode == "axisymmetric",
+                float(opt.r_min_factor), search.pairs_i, search.pairs_j, float(opt.alpha),
+                float(opt.beta), float(opt.eps_visc), opt.momentum_form == "corrected",
+                float(opt.axis_blend), float(opt.cond_tol), float(dt),
+                self._de_at_n if pairwise else _NO_RATES, pairwise, pp.rho0, pp.c0, pp.s,
+                pp.gamma0, pp.G, pp.Y0)
+            if not out[0]:
+                return False
+            search.n_calls += 1
+            self._ghost_conversions = self.conversions
+            self._ghost_reuse = None
+            self._last_ghosts = GhostSet.of_checked_arrays(
+                x=out[1], v=out[2], m=g.m, rho=g.rho, h=g.h, c=g.c, sdev=g.sdev, p=g.p, q=g.q,
+                ids=g.ids)
+        return True
+
     def _forces_one_call(self):
         """The particles' part of :meth:`_forces` in one compiled call
         (:func:`_force_rates_kernel`: the same kernels in the same order as
@@ -772,6 +829,8 @@ class Simulation:
         (:func:`_sph_update_kernel`), unless ``_ONE_CALL_PARTICLES`` is off or a particle is
         past the EOS limit (the NumPy steps then report it)."""
         P = self.particles
+        if _ONE_CALL_RATE_UPDATE and _ONE_CALL_PARTICLES and self._rate_update_one_call(dt):
+            return
         rates = self._particle_rates()
         if _ONE_CALL_PARTICLES:
             with self.timers("constitutive"):
@@ -1266,6 +1325,45 @@ def _time_step_kernel(fe_on, x, cells, orientation, active, rho, p, rho0, c0, s,
     if bad < 0:
         dt_p = _min_stable_step_kernel(prho, pp, prho0, pc0, ps, pgamma0, pG, ph, h_factor, pv)
     return dt_fe, dt_p, bad, all_finite(f)
+
+
+@numba.njit(cache=True)
+def _rate_update_kernel(cand, active, area0, rho0, rho, h_factor, nu, support, xp0, xn0,
+                        d_ext, radius_g, x, v, cells, gids, gh, gm, grho, gc, gsdev, gp, gq,
+                        ids_list, px, pv, ph, pm, prho, pc, psdev, pp, pq, pe, peps, prho_ref,
+                        ph0, xr0, reach_r, xg0, reach_g, radius, mirror_real, mirror_ghost,
+                        axi, r_min_factor, pi, pj, alpha, beta, eps, corrected, axis_blend,
+                        cond_tol, dt, de_prev, pairwise, prho0, pc0, ps, pgamma0, pG,
+                        pY0):  # pragma: no cover
+    """:meth:`Simulation._rate_update_one_call`: the ghost list's reuse test
+    (``interface._ghost_list_test`` on the candidates ``cand``); the node means of the ghost
+    cells ``gids`` (``interface._ghost_node_means``), their state taken over; if the ghosts
+    are the neighbour list's (``ids_list``) and it stands (``sph._needs_build_loop``), the
+    rates (``sph._rates_loop``) and :func:`_sph_update_kernel` in place on the particles.
+    Returns (applied, ghost positions, ghost velocities); not applied (and nothing
+    written) where a list would change or a particle is past the EOS limit."""
+    no = (False, np.empty((0, 2)), np.empty((0, 2)))
+    _, all_active, fits = _ghost_list_test(cand, active, area0, rho0, rho, h_factor, nu, ph,
+                                           support, px, xp0, x, xn0, d_ext, radius_g)
+    ng = gids.shape[0]
+    if not (all_active and fits) or ng == 0 or ng != ids_list.shape[0]:
+        return no
+    for k in range(ng):
+        if gids[k] != ids_list[k]:
+            return no
+    xg, vg = _ghost_node_means(x, v, cells, gids)
+    if _needs_build_loop(px, xr0, ph, reach_r, xg, xg0, gh, reach_g, support, radius):
+        return no
+    out = _rates_loop(px, pv, ph, pm, prho, pc, psdev, pp, pq, xg, vg, gh, gm, grho, gc,
+                      gsdev, gp, gq, mirror_real, mirror_ghost, axi, r_min_factor, pi, pj,
+                      support, alpha, beta, eps, corrected, pm, axis_blend, cond_tol)
+    D, W, de, ev = out[0], out[1], out[5], out[6]
+    status = _sph_update_kernel(prho, pe, pp, psdev, peps, pq, D, W, dt, de if pairwise else ev,
+                                de_prev, pairwise, prho0, pc0, ps, pgamma0, pG, pY0, prho_ref,
+                                ph0, nu, ph)
+    if status != -1:
+        return no
+    return True, xg, vg
 
 
 @numba.njit(cache=True)

@@ -782,6 +782,7 @@ def test_ghost_state_reuse_equals_fresh_ghosts(monkeypatch):
     real = solver.fe_ghosts_moved
     monkeypatch.setattr(solver, "fe_ghosts_moved",
                         lambda fe, g: reused.append(1) or real(fe, g))
+    monkeypatch.setattr(solver, "_ONE_CALL_RATE_UPDATE", False)  # (it reuses inside)
     for reuse in (True, False):
         monkeypatch.setattr(solver, "_REUSE_GHOST_STATE", reuse)
         sim = Simulation(taylor_scene(MPI.COMM_WORLD, 1), Settings(method="coupled",
@@ -809,27 +810,32 @@ def test_ghost_state_reuse_equals_fresh_ghosts(monkeypatch):
     assert not np.array_equal(g1.x, g0.x)
 
 
-def test_one_call_force_rates_equal_the_separate_stages(monkeypatch):
-    """The force call in one compiled call (sound speeds, ghost fields, the neighbour list's
-    reuse test, rates, the ghosts' reaction) leaves the coupled Taylor run where the
-    separate stages leave it, bit for bit: every particle field, the FE nodes and forces,
-    the booked energies and the neighbour list's builds; most force calls took it, and the
-    steps with a conversion (new ghost cells) did not."""
+@pytest.mark.parametrize("flag, method", [("_ONE_CALL_FORCES", "_forces_one_call"),
+                                          ("_ONE_CALL_RATE_UPDATE", "_rate_update_one_call")])
+def test_one_call_rate_calls_equal_the_separate_stages(monkeypatch, flag, method):
+    """Each rate call of a coupled step in one compiled call leaves the coupled Taylor run
+    where the separate stages leave it, bit for bit: every particle field, the FE nodes and
+    forces, the accelerations, the booked energies and the neighbour list's builds. The
+    force call: sound speeds, ghost fields, the neighbour list's reuse test, rates, the
+    ghosts' reaction. The first rate call and the update after it: the ghost list's reuse
+    test, the ghosts' node means, the neighbour list's reuse test, rates, the particles'
+    update. Most calls took the one-call path; force calls after a conversion (new ghost
+    cells) and first calls with a list to rebuild did not."""
     import fesph_fenicsx.solver as solver
 
     if MPI.COMM_WORLD.size > 1:  # one-rank path; two runs' partitions can differ
-        pytest.skip("the one-call force path is the one-rank path")
+        pytest.skip("the one-call rate calls are the one-rank path")
     out, taken = [], []
-    real = solver.Simulation._forces_one_call
+    real = getattr(solver.Simulation, method)
 
-    def counted(self):
-        res = real(self)
-        taken.append(res is not None)
+    def counted(self, *args):
+        res = real(self, *args)
+        taken.append(res is not None and res is not False)
         return res
 
-    monkeypatch.setattr(solver.Simulation, "_forces_one_call", counted)
+    monkeypatch.setattr(solver.Simulation, method, counted)
     for one_call in (True, False):
-        monkeypatch.setattr(solver, "_ONE_CALL_FORCES", one_call)
+        monkeypatch.setattr(solver, flag, one_call)
         sim = Simulation(taylor_scene(MPI.COMM_WORLD, 1), Settings(method="coupled",
                                                                     end_time=8e-6,
                                                                     rest_fraction=None))
@@ -838,10 +844,13 @@ def test_one_call_force_rates_equal_the_separate_stages(monkeypatch):
         out.append(({k: b[:P.n].copy() for k, b in P._buf.items()}, sim.fe.x.copy(),
                     sim.fe.v.copy(), sim.f.copy(), sim.a_particles.copy(),
                     (sim.n, sim.conversions, dict(sim.booked_particles),
-                     sim.search.n_builds, sim.search.n_extends)))
-        if one_call:  # (each force call with particles asks)
+                     sim.search.n_builds, sim.search.n_extends, sim.ghost_search.n_builds)))
+        if one_call:  # (each call with particles asks)
             assert len(taken) > 100 and sum(taken) > 0.6 * len(taken), taken
-            assert len(taken) - sum(taken) >= sim.conversions, taken
+            # the force calls after a conversion (new ghost cells) take the stages; the
+            # first calls, where the ghost or neighbour list is rebuilt
+            skipped = len(taken) - sum(taken)
+            assert skipped >= (sim.conversions if flag == "_ONE_CALL_FORCES" else 1), taken
     a, b = out
     assert a[5] == b[5] and a[5][1] > 3
     for k in a[0]:
