@@ -139,7 +139,11 @@ def main() -> None:
                      f"{ns(r['particle_limit_mean_ns'])} |")
     lines += ["", "Per-stage seconds (medians). `neighbours` is a part of `sph_rates` (the "
               "neighbour-list upkeep inside each rate evaluation), and so is the `ghosts` time "
-              "of the rate calls; `setup` is the simulation's construction.", ""]
+              "of the rate calls; `setup` is the simulation's construction. On one rank the "
+              "coupled run takes most rate calls in one compiled call each (the force call "
+              "with the ghosts' fields and reaction; the first call with the ghost list's "
+              "test and the particles' update): their ghost and neighbour-list work and the "
+              "particles' constitutive update count in `sph_rates` then.", ""]
     lines += stage_table([{**r, "res": r["resolution"]} for r in rows], ("method", "res"), 3)
     write(args.out, {"meta": meta, "rows": rows,
                      "coupled_over_sph": {str(k): v for k, v in ratios.items()}}, lines)
