@@ -309,9 +309,10 @@ def _pressure_kernel(rho, e, rho0, c0, s, gamma0):  # pragma: no cover
 
 @numba.njit(cache=True)
 def eq2_root(ratio: float, nu: float) -> float:  # pragma: no cover
-    """(ρ₀/ρ)^(1/ν) of eq. (2) with the bits of NumPy's ``ratio ** (1.0 / nu)``: NumPy takes
-    an exponent of 0.5 as a square root, and any other through the C library's pow, as the
-    compiled ``**`` does."""
+    """(ρ₀/ρ)^(1/ν) of eq. (2), the one root every path takes (``sph.smoothing_length``
+    too): a square root for ν = 2, the C library's pow otherwise. These are NumPy's bits
+    here (it takes an exponent of 0.5 as a square root, others through pow); on CPUs with
+    AVX-512 NumPy's power may take a SIMD pow instead."""
     if nu == 2.0:
         return math.sqrt(ratio)
     return ratio ** (1.0 / nu)

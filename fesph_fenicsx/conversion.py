@@ -49,7 +49,6 @@ def cell_particle_data(fe, cells: npt.ArrayLike, h_factor: float = H_FACTOR) -> 
     m, rho, rho0, x, v, h0, sdev, p, e, eps_p, mat, body, source = _cell_particle_kernel(
         cells, fe.cells, fe.node_share, fe.v, fe.x, fe.area0, float(h_factor), st.rho,
         par.rho0, st.sdev, st.p, st.e, st.eps_p, fe.material_index, fe.body, fe.input_cell)
-    # h in NumPy's power (LLVM's differs in the last bit for some values)
     h = smoothing_length(h0, rho0, rho, fe.scene.mode)
     return {"m": m, "rho": rho, "rho0": rho0, "x": x, "v": v, "h": h, "h0": h0, "mat": mat,
             "body": body, "sdev": sdev, "p": p, "q": np.zeros(cells.size), "e": e,

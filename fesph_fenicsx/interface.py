@@ -1776,8 +1776,8 @@ def _ghost_fields(x, v, cells, cand, active, cell_mass, rho, p, q, sdev, rho0, c
 
 
 def _cell_h(fe, c: IntArray, h_factor: float) -> Array:
-    """h of cells ``c`` as ghosts: eq. (2) with h₀ = h_factor √A₀, in NumPy; the reference of
-    :func:`_max_cell_h` and of the compiled ghost fields."""
+    """h of cells ``c`` as ghosts: eq. (2) with h₀ = h_factor √A₀ (``smoothing_length``);
+    the reference of :func:`_max_cell_h` and of the compiled ghost fields."""
     return smoothing_length(h_factor * np.sqrt(fe.area0[c]), fe.par.rho0[c], fe.state.rho[c],
                             fe.scene.mode)
 

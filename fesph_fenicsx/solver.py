@@ -20,6 +20,7 @@ import numpy as np
 from mpi4py import MPI
 
 from . import constitutive
+from . import sph as _sph
 from .constitutive import (
     _bulk_sound_speed_kernel,
     _min_stable_step_kernel,
@@ -365,7 +366,6 @@ class Simulation:
         self._fe_updates = 0  # FE state updates so far
         self._trD = np.zeros(self.fe.n_cells)  # tr D of the last FE update (for the time step)
         self._ghost_reuse = None  # (cells, (FE updates, conversions), ghosts) of a force call
-        self._sound_key = (-1, -1)  # (step, particles) of the particles' sound speeds
         self._de_at_n = np.zeros(0)
         self.f = np.zeros_like(self.fe.x)
         self._forces()
@@ -535,13 +535,7 @@ class Simulation:
         the ghosts' push is returned to the FE cells (see :meth:`_forces`)."""
         P = self.particles
         with self.timers("sph_rates"):
-            # The sound speed at (ρ, p): a step's first rate call sees the state of the last
-            # force call (the predictor and slide lines move particles, conversions come
-            # after this call), so its speeds stand.
-            key = (self.n, P.n)
-            if for_momentum or self._sound_key != key:
-                P.c = constitutive.bulk_sound_speed(P.rho, P.p, self._particle_par())
-                self._sound_key = key
+            P.c = constitutive.bulk_sound_speed(P.rho, P.p, self._particle_par())
             gs = None
             use_ghosts = self._coupled and self._fe_on and (
                 not for_momentum or self.settings.ghost_momentum)
@@ -654,7 +648,8 @@ class Simulation:
         :func:`_sph_update_kernel`, so the same bits), on one rank in the coupled method when
         the ghost list and the neighbour list both stand and the ghosts' state is that of
         the force call before (only the nodes moved). Returns whether it applied; if not,
-        nothing was changed."""
+        nothing was changed but the particles' sound speeds, to the values the separate
+        stages give them."""
         s, P, fe, search, gsearch = (self.settings, self.particles, self.fe, self.search,
                                      self.ghost_search)
         opt = s.sph
@@ -662,9 +657,9 @@ class Simulation:
         if not (self.comm.size == 1 and self._coupled and self._fe_on and _REUSE_GHOST_STATE
                 and prev is not None and prev[0] is gsearch.cells
                 and prev[1] == (self._fe_updates, self.conversions)
-                and self._sound_key == (self.n, P.n) and search._ghost_ids is not None
+                and search._ghost_ids is not None and search.support == opt.support
                 and search._key is not None and search._key[:2] == (self.mode, P.n)
-                and opt.backend == "numba" and HAVE_NUMBA
+                and opt.backend == "numba" and HAVE_NUMBA and _sph._FUSED
                 and not opt.artificial_stress > 0.0):
             return False
         ref = gsearch.list_test_state(P)
@@ -678,15 +673,17 @@ class Simulation:
                 gsearch.cells, fe.active, fe.area0, fe.par.rho0, st.rho, float(s.h_factor),
                 NU[self.mode], float(opt.support), *ref, fe.x, fe.v, fe.cells, g.ids, g.h, g.m,
                 g.rho, g.c, g.sdev, g.p, g.q, search._ghost_ids, P.x, P.v, P.h, P.m, P.rho,
-                P.c, P.sdev, P.p, P.q, P.e, P.eps_p, P.rho0, P.h0, search._x_real0,
+                P.c, P.sdev, P.p, P.q, P.e, P.eps_p, P.rho0, P.h0, pp.rho0, pp.c0, pp.s,
+                pp.gamma0, pp.G, pp.Y0, search._x_real0,
                 search._reach_real, search._x_ghost0, search._reach_ghost, search.radius,
                 search.mirror_real, search.mirror_ghost, self.mode == "axisymmetric",
                 float(opt.r_min_factor), search.pairs_i, search.pairs_j, float(opt.alpha),
                 float(opt.beta), float(opt.eps_visc), opt.momentum_form == "corrected",
                 float(opt.axis_blend), float(opt.cond_tol), float(dt),
-                self._de_at_n if pairwise else _NO_RATES, pairwise, pp.rho0, pp.c0, pp.s,
-                pp.gamma0, pp.G, pp.Y0)
-            if not out[0]:
+                self._de_at_n if pairwise else _NO_RATES, pairwise)
+            if out[0] == -2:
+                raise AssertionError("unreachable: the update and the EOS disagree")
+            if out[0] == 0:  # (the sound speeds are written either way)
                 return False
             search.n_calls += 1
             self._ghost_conversions = self.conversions
@@ -712,7 +709,8 @@ class Simulation:
         if not (self.comm.size == 1 and self._coupled and self._fe_on and s.ghost_momentum
                 and self._ghost_conversions == self.conversions and ids_before is not None
                 and search._key is not None and search._key[:2] == (self.mode, P.n)
-                and opt.backend == "numba" and HAVE_NUMBA and not opt.artificial_stress > 0.0
+                and search.support == opt.support and opt.backend == "numba" and HAVE_NUMBA
+                and _sph._FUSED and not opt.artificial_stress > 0.0
                 and self.ghost_search.cells.size):
             return None
         with self.timers("sph_rates"):
@@ -728,8 +726,7 @@ class Simulation:
                 float(opt.alpha), float(opt.beta), float(opt.eps_visc),
                 opt.momentum_form == "corrected", float(opt.axis_blend), float(opt.cond_tol),
                 _GHOST_CELL_BITS, fe.n_nodes)
-            self._sound_key = (self.n, P.n)  # (written whether or not the rest applies)
-            if not out[0]:
+            if not out[0]:  # (the sound speeds are written either way)
                 return None
             search.n_calls += 1
             _, dv, de, ids, xg, vg, sg, f, external = out
@@ -1331,18 +1328,23 @@ def _time_step_kernel(fe_on, x, cells, orientation, active, rho, p, rho0, c0, s,
 def _rate_update_kernel(cand, active, area0, rho0, rho, h_factor, nu, support, xp0, xn0,
                         d_ext, radius_g, x, v, cells, gids, gh, gm, grho, gc, gsdev, gp, gq,
                         ids_list, px, pv, ph, pm, prho, pc, psdev, pp, pq, pe, peps, prho_ref,
-                        ph0, xr0, reach_r, xg0, reach_g, radius, mirror_real, mirror_ghost,
-                        axi, r_min_factor, pi, pj, alpha, beta, eps, corrected, axis_blend,
-                        cond_tol, dt, de_prev, pairwise, prho0, pc0, ps, pgamma0, pG,
-                        pY0):  # pragma: no cover
-    """:meth:`Simulation._rate_update_one_call`: the ghost list's reuse test
+                        ph0, prho0, pc0, ps, pgamma0, pG, pY0, xr0, reach_r, xg0, reach_g,
+                        radius, mirror_real, mirror_ghost, axi, r_min_factor, pi, pj, alpha,
+                        beta, eps, corrected, axis_blend, cond_tol, dt, de_prev,
+                        pairwise):  # pragma: no cover
+    """:meth:`Simulation._rate_update_one_call`: the particles' sound speeds into ``pc``
+    (``constitutive._bulk_sound_speed_kernel``); the ghost list's reuse test
     (``interface._ghost_list_test`` on the candidates ``cand``); the node means of the ghost
     cells ``gids`` (``interface._ghost_node_means``), their state taken over; if the ghosts
     are the neighbour list's (``ids_list``) and it stands (``sph._needs_build_loop``), the
     rates (``sph._rates_loop``) and :func:`_sph_update_kernel` in place on the particles.
-    Returns (applied, ghost positions, ghost velocities); not applied (and nothing
-    written) where a list would change or a particle is past the EOS limit."""
-    no = (False, np.empty((0, 2)), np.empty((0, 2)))
+    Returns (1, ghost positions, ghost velocities); (0, ...) with nothing written but the
+    sound speeds where a list would change or a particle is past the EOS limit; (−2, ...)
+    where the update and the EOS disagree (cannot happen: the separate stage raises)."""
+    no = (0, np.empty((0, 2)), np.empty((0, 2)))
+    c = _bulk_sound_speed_kernel(prho, pp, prho0, pc0, ps, pgamma0)
+    for i in range(c.shape[0]):
+        pc[i] = c[i]
     _, all_active, fits = _ghost_list_test(cand, active, area0, rho0, rho, h_factor, nu, ph,
                                            support, px, xp0, x, xn0, d_ext, radius_g)
     ng = gids.shape[0]
@@ -1361,9 +1363,11 @@ def _rate_update_kernel(cand, active, area0, rho0, rho, h_factor, nu, support, x
     status = _sph_update_kernel(prho, pe, pp, psdev, peps, pq, D, W, dt, de if pairwise else ev,
                                 de_prev, pairwise, prho0, pc0, ps, pgamma0, pG, pY0, prho_ref,
                                 ph0, nu, ph)
+    if status == -2:
+        return -2, xg, vg
     if status != -1:
         return no
-    return True, xg, vg
+    return 1, xg, vg
 
 
 @numba.njit(cache=True)

@@ -189,12 +189,12 @@ _FIELDS: dict[str, tuple[tuple[int, ...], type, str]] = {
 
 def _field_property(name: str, doc: str) -> property:
     def getter(self: ParticleSet) -> np.ndarray:
-        # The views of the first n rows are made once per change of n or of the buffers
-        # (a copy of the set has buffers of its own): a solver step reads some 50 fields,
-        # and slicing anew cost 0.4 us a read.
-        if self._views_n is not self.n or self._views_of != id(self._buf):
+        # The views of the first n rows are made once per change of n or of the buffers (a
+        # copy or a pickle of the set leaves the views out, see __getstate__): a solver
+        # step reads some 50 fields, and slicing anew cost 0.4 us a read.
+        if self._views_n != self.n or self._views_of is not self._buf:
             self._views = {k: b[: self.n] for k, b in self._buf.items()}
-            self._views_n, self._views_of = self.n, id(self._buf)
+            self._views_n, self._views_of = self.n, self._buf
         return self._views[name]
 
     def setter(self: ParticleSet, value: npt.ArrayLike) -> None:
@@ -220,7 +220,12 @@ class ParticleSet:
     _buf: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
     _views: dict[str, np.ndarray] = field(default_factory=dict, repr=False, compare=False)
     _views_n: int | None = field(default=None, repr=False, compare=False)
-    _views_of: int = field(default=-1, repr=False, compare=False)  # id of their buffers
+    _views_of: dict | None = field(default=None, repr=False, compare=False)  # their buffers
+
+    def __getstate__(self) -> dict:  # copies and pickles: the buffers, not the views
+        state = self.__dict__.copy()
+        state.update(_views={}, _views_n=None, _views_of=None)
+        return state
 
     def __post_init__(self) -> None:
         if not self._buf:
@@ -235,6 +240,7 @@ class ParticleSet:
             new[name] = arr
         self._buf = new
         self.capacity = capacity
+        self._views_n = None  # (views of the new buffers on the next read)
 
     def reserve(self, capacity: int) -> None:
         """Make room for at least ``capacity`` particles (keeps the data)."""
@@ -413,9 +419,20 @@ def planar_volume(m: Array, rho: Array, x: Array, mode: GeometryMode,
 
 
 def smoothing_length(h0: Array, rho0: Array, rho: Array, mode: GeometryMode) -> Array:
-    """Paper eq. (2): h = h₀ (ρ₀/ρ)^(1/ν), ν = 3 axisymmetric, 2 plane strain (m)."""
+    """Paper eq. (2): h = h₀ (ρ₀/ρ)^(1/ν), ν = 3 axisymmetric, 2 plane strain (m).
+
+    The root is :func:`~fesph_fenicsx.constitutive.eq2_root`, the one the compiled passes
+    take, so every path gives the same bits (NumPy's own power may take a SIMD pow on some
+    CPUs); ``h0 * (rho0 / rho) ** (1 / ν)`` without Numba."""
     _check_mode(mode)
-    return h0 * (rho0 / rho) ** (1.0 / NU[mode])
+    if not HAVE_NUMBA:
+        return h0 * (rho0 / rho) ** (1.0 / NU[mode])
+    h0, rho0, rho = np.broadcast_arrays(*(np.asarray(a, dtype=np.float64)
+                                          for a in (h0, rho0, rho)))
+    out = _smoothing_length_loop(np.ascontiguousarray(h0).ravel(),
+                                 np.ascontiguousarray(rho0).ravel(),
+                                 np.ascontiguousarray(rho).ravel(), NU[mode])
+    return out.reshape(h0.shape)
 
 
 def particle_time_steps(h: Array, c: Array, v: Array) -> Array:
@@ -1005,6 +1022,16 @@ _NO_GHOST_FIELDS = ((np.zeros((0, 2)),) * 2 + (np.zeros(0),) * 4 + (np.zeros((0,
 
 try:  # Numba is optional: the NumPy backend gives the same numbers.
     import numba as _nb
+
+    from .constitutive import eq2_root as _eq2_root
+
+    @_nb.njit(cache=True)
+    def _smoothing_length_loop(h0, rho0, rho, nu):  # pragma: no cover
+        """h₀ (ρ₀/ρ)^(1/ν) per point (see :func:`smoothing_length`)."""
+        out = np.empty(h0.shape[0])
+        for i in range(h0.shape[0]):
+            out[i] = h0[i] * _eq2_root(rho0[i] / rho[i], nu)
+        return out
 
     @_nb.njit(cache=True)
     def _pack_sums(A, Gv, Fs, Fv, es, ev, acc, into):  # pragma: no cover

@@ -753,6 +753,39 @@ def test_append_keeps_data_and_grows_capacity():
     assert np.all(ps.e == 7.0)
 
 
+def test_field_views_follow_the_buffers():
+    """A field read is always a view of the current buffers: after growth by append or
+    reserve (twice in a row, with no read between), a removal, a direct assignment, and in
+    a deep copy or an unpickled copy, which have buffers of their own (and carry no views)."""
+    import copy
+    import pickle
+
+    ps = sph.ParticleSet()
+    ps.append(m=[1.0, 2.0, 3.0], rho=RHO0, rho0=RHO0, x=np.zeros((3, 2)), v=np.zeros((3, 2)),
+              h=0.1, h0=0.1)
+
+    def live(p):
+        return all(np.shares_memory(getattr(p, f), p._buf[f]) for f in ("rho", "x", "sdev"))
+
+    ps.rho
+    for cap in (1000, 5000):  # two reallocations between reads
+        ps.reserve(cap)
+    assert live(ps)
+    ps.rho[:] = 7.0
+    assert np.all(ps._buf["rho"][:3] == 7.0)
+    ps.append(m=4.0, rho=RHO0, rho0=RHO0, x=[[1.0, 1.0]], v=[[0.0, 0.0]], h=0.1, h0=0.1)
+    assert ps.x.shape == (4, 2) and live(ps)
+    ps.remove([0])
+    assert ps.n == 3 and ps.m.tolist() == [2.0, 3.0, 4.0] and live(ps)
+    ps.e = 5.0
+    assert np.all(ps._buf["e"][:3] == 5.0)
+    for other in (copy.deepcopy(ps), pickle.loads(pickle.dumps(ps))):
+        assert other._views == {}  # (copies of views would be arrays of their own)
+        assert live(other) and not np.shares_memory(other.x, ps.x)
+        other.x[:] = 3.0
+        assert np.all(other._buf["x"][:3] == 3.0) and not np.any(ps.x == 3.0)
+
+
 @pytest.mark.parametrize("field,value", [("h0", 0.0), ("h", -1.0), ("m", 0.0),
                                          ("rho", np.nan), ("rho0", -1.0)])
 def test_append_rejects_bad_values(field, value):
