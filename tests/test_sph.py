@@ -767,7 +767,7 @@ def test_field_views_follow_the_buffers():
     def live(p):
         return all(np.shares_memory(getattr(p, f), p._buf[f]) for f in ("rho", "x", "sdev"))
 
-    ps.rho
+    assert ps.rho.shape == (3,)  # a read: the views are made
     for cap in (1000, 5000):  # two reallocations between reads
         ps.reserve(cap)
     assert live(ps)
