@@ -768,6 +768,17 @@ def test_one_call_fe_predictor_equals_the_separate_steps(monkeypatch):
     assert fe.fixed.any() and not out[0][1][fe.fixed].any()
 
 
+def _coupled_taylor_run(end_time: float):
+    """The coupled Taylor impact run to ``end_time`` (s) on this rank's mesh, and a copy of
+    its particles' fields (the runs that compare one-rank paths with the separate stages)."""
+    sim = Simulation(taylor_scene(MPI.COMM_WORLD, 1), Settings(method="coupled",
+                                                                end_time=end_time,
+                                                                rest_fraction=None))
+    sim.run()
+    P = sim.particles
+    return sim, {k: b[:P.n].copy() for k, b in P._buf.items()}
+
+
 def test_ghost_state_reuse_equals_fresh_ghosts(monkeypatch):
     """The first rate call of a step takes the ghosts' state from the force call before it
     (only the node means are new) and leaves the coupled Taylor run where fresh ghosts
@@ -785,13 +796,9 @@ def test_ghost_state_reuse_equals_fresh_ghosts(monkeypatch):
     monkeypatch.setattr(solver, "_ONE_CALL_RATE_UPDATE", False)  # (it reuses inside)
     for reuse in (True, False):
         monkeypatch.setattr(solver, "_REUSE_GHOST_STATE", reuse)
-        sim = Simulation(taylor_scene(MPI.COMM_WORLD, 1), Settings(method="coupled",
-                                                                    end_time=6e-6,
-                                                                    rest_fraction=None))
-        sim.run()
-        P = sim.particles
-        out.append(({k: b[:P.n].copy() for k, b in P._buf.items()}, sim.fe.x.copy(),
-                    sim.fe.v.copy(), sim.n, sim.conversions, dict(sim.booked_particles)))
+        sim, fields = _coupled_taylor_run(6e-6)
+        out.append((fields, sim.fe.x.copy(), sim.fe.v.copy(), sim.n, sim.conversions,
+                    dict(sim.booked_particles)))
         if reuse:
             assert len(reused) > sim.n // 2  # most steps took the state over
     a, b = out
@@ -836,13 +843,9 @@ def test_one_call_rate_calls_equal_the_separate_stages(monkeypatch, flag, method
     monkeypatch.setattr(solver.Simulation, method, counted)
     for one_call in (True, False):
         monkeypatch.setattr(solver, flag, one_call)
-        sim = Simulation(taylor_scene(MPI.COMM_WORLD, 1), Settings(method="coupled",
-                                                                    end_time=8e-6,
-                                                                    rest_fraction=None))
-        sim.run()
-        P = sim.particles
-        out.append(({k: b[:P.n].copy() for k, b in P._buf.items()}, sim.fe.x.copy(),
-                    sim.fe.v.copy(), sim.f.copy(), sim.a_particles.copy(),
+        sim, fields = _coupled_taylor_run(8e-6)
+        out.append((fields, sim.fe.x.copy(), sim.fe.v.copy(), sim.f.copy(),
+                    sim.a_particles.copy(),
                     (sim.n, sim.conversions, dict(sim.booked_particles),
                      sim.search.n_builds, sim.search.n_extends, sim.ghost_search.n_builds)))
         if one_call:  # (each call with particles asks)
