@@ -1383,8 +1383,8 @@ def _force_rates_kernel(x, v, cells, cand, active, cell_mass, rho, p, q, sdev, r
     list and it stands (``sph._needs_build_loop``), the rates (``sph._rates_loop``) and the
     ghosts' reaction on the nodes (``interface._ghost_reaction_kernel``, one rank: the ids
     are the cells). Returns (applied, dv/dt, de/dt, ghost ids, positions, velocities,
-    deviators, the (6, k) field block, the nodal reaction); with applied False the rest is
-    empty."""
+    deviators, the (6, k) field block, the nodal reaction); with applied False the rates
+    and the reaction are empty."""
     c = _bulk_sound_speed_kernel(prho, pp, prho0, pc0, ps, pgamma0)
     for i in range(c.shape[0]):
         pc[i] = c[i]

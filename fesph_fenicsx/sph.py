@@ -432,7 +432,7 @@ def smoothing_length(h0: Array, rho0: Array, rho: Array, mode: GeometryMode) -> 
     out = _smoothing_length_loop(np.ascontiguousarray(h0).ravel(),
                                  np.ascontiguousarray(rho0).ravel(),
                                  np.ascontiguousarray(rho).ravel(), NU[mode])
-    return out.reshape(h0.shape)
+    return out.reshape(h0.shape)[()]  # (a NumPy scalar for scalar arguments, as before)
 
 
 def particle_time_steps(h: Array, c: Array, v: Array) -> Array:
