@@ -1572,8 +1572,7 @@ class GhostSearch:
         """This rank's candidate cells, rebuilt if needed."""
         P = particles
         n0 = self._n_particles
-        known = (n0 > 0 and P.n >= n0
-                 and (int(P.id[0]), int(P.id[n0 - 1])) == self._ids)  # old ones in front
+        known = self._knows(P)
         if not known and (P.n == 0 or not fe.active.any()):
             self._n_particles = -1
             self.cells = np.zeros(0, dtype=np.int64)
@@ -1610,10 +1609,15 @@ class GhostSearch:
         be that test alone: the list does not know these particles, or some were
         appended since. For a caller that runs the test itself in a compiled call
         (``_ghost_list_test``) and keeps the list where it holds."""
-        P, n0 = particles, self._n_particles
-        if not (n0 > 0 and P.n == n0 and (int(P.id[0]), int(P.id[n0 - 1])) == self._ids):
+        if not (self._knows(particles) and particles.n == self._n_particles):
             return None
         return self._xp0, self._xn0, self._d_ext, self._radius
+
+    def _knows(self, P) -> bool:
+        """Whether the list was made for these particles (or their first ones: appended
+        particles come at the end)."""
+        n0 = self._n_particles
+        return n0 > 0 and P.n >= n0 and (int(P.id[0]), int(P.id[n0 - 1])) == self._ids
 
     def _append(self, fe, P, n0: int) -> None:
         """Particles n0.. were appended: add the active cells within R of them (and drop

@@ -8,6 +8,7 @@ calls and time in :attr:`Simulation.timers`.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import time
 from collections import defaultdict
@@ -641,6 +642,34 @@ class Simulation:
                 self.fe.set_geometry()
                 self.f = self.fe.internal_force(external)
 
+    def _one_call_rates_apply(self) -> bool:
+        """What both one-call rate calls ask first: one rank, the coupled method with FE
+        cells, the fused compiled rates of :func:`~fesph_fenicsx.sph.compute_rates` (no
+        artificial stress), and a neighbour list made for these particles with ghosts."""
+        search, opt = self.search, self.settings.sph
+        return (self.comm.size == 1 and self._coupled and self._fe_on
+                and search._ghost_ids is not None and search._key is not None
+                and search._key[:2] == (self.mode, self.particles.n)
+                and search.support == opt.support and opt.backend == "numba" and HAVE_NUMBA
+                and _sph._FUSED and not opt.artificial_stress > 0.0)
+
+    def _one_call_blocks(self) -> tuple[tuple, tuple, tuple]:
+        """The argument blocks both one-call kernels take: the particles (with their sound
+        speeds' parameters), the neighbour list (ghost ids, reference state, mirrors,
+        candidate pairs) and the rate options (:func:`~fesph_fenicsx.sph._rates_loop`'s)."""
+        P, search, opt, pp = self.particles, self.search, self.settings.sph, self._particle_par()
+        particles = (P.x, P.v, P.h, P.m, P.rho, P.c, P.sdev, P.p, P.q, pp.rho0, pp.c0, pp.s,
+                     pp.gamma0)
+        neighbour_list = (search._ghost_ids, search._x_real0, search._reach_real,
+                          search._x_ghost0, search._reach_ghost, search.radius,
+                          search.mirror_real, search.mirror_ghost, search.pairs_i,
+                          search.pairs_j)
+        options = (self.mode == "axisymmetric", float(opt.r_min_factor), float(opt.support),
+                   float(opt.alpha), float(opt.beta), float(opt.eps_visc),
+                   opt.momentum_form == "corrected", float(opt.axis_blend),
+                   float(opt.cond_tol))
+        return particles, neighbour_list, options
+
     def _rate_update_one_call(self, dt: float) -> bool:
         """The first rate call of a step and the particles' update after it in one compiled
         call (:func:`_rate_update_kernel`: the same kernels in the same order as
@@ -650,42 +679,31 @@ class Simulation:
         the force call before (only the nodes moved). Returns whether it applied; if not,
         nothing was changed but the particles' sound speeds, to the values the separate
         stages give them."""
-        s, P, fe, search, gsearch = (self.settings, self.particles, self.fe, self.search,
-                                     self.ghost_search)
-        opt = s.sph
+        s, P, fe, gsearch = self.settings, self.particles, self.fe, self.ghost_search
         prev = self._ghost_reuse
-        if not (self.comm.size == 1 and self._coupled and self._fe_on and _REUSE_GHOST_STATE
-                and prev is not None and prev[0] is gsearch.cells
+        if not (_REUSE_GHOST_STATE and prev is not None and prev[0] is gsearch.cells
                 and prev[1] == (self._fe_updates, self.conversions)
-                and search._ghost_ids is not None and search.support == opt.support
-                and search._key is not None and search._key[:2] == (self.mode, P.n)
-                and opt.backend == "numba" and HAVE_NUMBA and _sph._FUSED
-                and not opt.artificial_stress > 0.0):
+                and self._one_call_rates_apply()):
             return False
         ref = gsearch.list_test_state(P)
         if ref is None:
             return False
         g = prev[2]
         with self.timers("sph_rates"):
-            st, pp = fe.state, self._particle_par()
+            particles, neighbour_list, options = self._one_call_blocks()
+            pp = self._particle_par()
             pairwise = s.sph_energy == "pairwise"
             out = _rate_update_kernel(
-                gsearch.cells, fe.active, fe.area0, fe.par.rho0, st.rho, float(s.h_factor),
-                NU[self.mode], float(opt.support), *ref, fe.x, fe.v, fe.cells, g.ids, g.h, g.m,
-                g.rho, g.c, g.sdev, g.p, g.q, search._ghost_ids, P.x, P.v, P.h, P.m, P.rho,
-                P.c, P.sdev, P.p, P.q, P.e, P.eps_p, P.rho0, P.h0, pp.rho0, pp.c0, pp.s,
-                pp.gamma0, pp.G, pp.Y0, search._x_real0,
-                search._reach_real, search._x_ghost0, search._reach_ghost, search.radius,
-                search.mirror_real, search.mirror_ghost, self.mode == "axisymmetric",
-                float(opt.r_min_factor), search.pairs_i, search.pairs_j, float(opt.alpha),
-                float(opt.beta), float(opt.eps_visc), opt.momentum_form == "corrected",
-                float(opt.axis_blend), float(opt.cond_tol), float(dt),
+                gsearch.cells, fe.active, fe.area0, fe.par.rho0, fe.state.rho,
+                float(s.h_factor), NU[self.mode], *ref, fe.x, fe.v, fe.cells, g.ids, g.h, g.m,
+                g.rho, g.c, g.sdev, g.p, g.q, *particles, P.e, P.eps_p, P.rho0, P.h0, pp.G,
+                pp.Y0, *neighbour_list, *options, float(dt),
                 self._de_at_n if pairwise else _NO_RATES, pairwise)
             if out[0] == -2:
                 raise AssertionError("unreachable: the update and the EOS disagree")
             if out[0] == 0:  # (the sound speeds are written either way)
                 return False
-            search.n_calls += 1
+            self.search.n_calls += 1
             self._ghost_conversions = self.conversions
             self._ghost_reuse = None
             self._last_ghosts = GhostSet.of_checked_arrays(
@@ -703,32 +721,20 @@ class Simulation:
         conversion since) and its neighbour list stands. Returns the ghosts' reaction on the
         FE nodes (N), or None where it does not apply (then nothing was changed but the
         particles' sound speeds, to the values the separate stages give them)."""
-        s, P, fe, search = self.settings, self.particles, self.fe, self.search
-        opt = s.sph
-        ids_before = search._ghost_ids
-        if not (self.comm.size == 1 and self._coupled and self._fe_on and s.ghost_momentum
-                and self._ghost_conversions == self.conversions and ids_before is not None
-                and search._key is not None and search._key[:2] == (self.mode, P.n)
-                and search.support == opt.support and opt.backend == "numba" and HAVE_NUMBA
-                and _sph._FUSED and not opt.artificial_stress > 0.0
-                and self.ghost_search.cells.size):
+        s, fe = self.settings, self.fe
+        if not (s.ghost_momentum and self._ghost_conversions == self.conversions
+                and self.ghost_search.cells.size and self._one_call_rates_apply()):
             return None
         with self.timers("sph_rates"):
-            st, par, pp = fe.state, fe.par, self._particle_par()
+            st, par = fe.state, fe.par
             out = _force_rates_kernel(
                 fe.x, fe.v, fe.cells, self.ghost_search.cells, fe.active, fe.cell_mass, st.rho,
                 st.p, st.q, st.sdev, par.rho0, par.c0, par.s, par.gamma0, fe.area0,
-                float(s.h_factor), NU[self.mode], ids_before, P.x, P.v, P.h, P.m, P.rho, P.c,
-                P.sdev, P.p, P.q, pp.rho0, pp.c0, pp.s, pp.gamma0, search._x_real0,
-                search._reach_real, search._x_ghost0, search._reach_ghost, search.radius,
-                search.mirror_real, search.mirror_ghost, self.mode == "axisymmetric",
-                float(opt.r_min_factor), search.pairs_i, search.pairs_j, float(opt.support),
-                float(opt.alpha), float(opt.beta), float(opt.eps_visc),
-                opt.momentum_form == "corrected", float(opt.axis_blend), float(opt.cond_tol),
+                float(s.h_factor), NU[self.mode], *itertools.chain(*self._one_call_blocks()),
                 _GHOST_CELL_BITS, fe.n_nodes)
             if not out[0]:  # (the sound speeds are written either way)
                 return None
-            search.n_calls += 1
+            self.search.n_calls += 1
             _, dv, de, ids, xg, vg, sg, f, external = out
             gs = GhostSet.of_checked_arrays(x=xg, v=vg, m=f[0], rho=f[1], h=f[5], c=f[2],
                                             sdev=sg, p=f[3], q=f[4], ids=ids)
@@ -1325,14 +1331,27 @@ def _time_step_kernel(fe_on, x, cells, orientation, active, rho, p, rho0, c0, s,
 
 
 @numba.njit(cache=True)
-def _rate_update_kernel(cand, active, area0, rho0, rho, h_factor, nu, support, xp0, xn0,
-                        d_ext, radius_g, x, v, cells, gids, gh, gm, grho, gc, gsdev, gp, gq,
-                        ids_list, px, pv, ph, pm, prho, pc, psdev, pp, pq, pe, peps, prho_ref,
-                        ph0, prho0, pc0, ps, pgamma0, pG, pY0, xr0, reach_r, xg0, reach_g,
-                        radius, mirror_real, mirror_ghost, axi, r_min_factor, pi, pj, alpha,
+def _same_ids(a, b) -> bool:  # pragma: no cover
+    """Whether two id arrays are equal (and not empty)."""
+    if a.shape[0] == 0 or a.shape[0] != b.shape[0]:
+        return False
+    for k in range(a.shape[0]):
+        if a[k] != b[k]:
+            return False
+    return True
+
+
+@numba.njit(cache=True)
+def _rate_update_kernel(cand, active, area0, rho0, rho, h_factor, nu, xp0, xn0, d_ext,
+                        radius_g, x, v, cells, gids, gh, gm, grho, gc, gsdev, gp, gq, px, pv,
+                        ph, pm, prho, pc, psdev, pp, pq, prho0, pc0, ps, pgamma0, pe, peps,
+                        prho_ref, ph0, pG, pY0, ids_list, xr0, reach_r, xg0, reach_g, radius,
+                        mirror_real, mirror_ghost, pi, pj, axi, r_min_factor, kappa, alpha,
                         beta, eps, corrected, axis_blend, cond_tol, dt, de_prev,
                         pairwise):  # pragma: no cover
-    """:meth:`Simulation._rate_update_one_call`: the particles' sound speeds into ``pc``
+    """:meth:`Simulation._rate_update_one_call` (the blocks of
+    :meth:`Simulation._one_call_blocks` from ``px`` on, between them the particles' update
+    fields): the particles' sound speeds into ``pc``
     (``constitutive._bulk_sound_speed_kernel``); the ghost list's reuse test
     (``interface._ghost_list_test`` on the candidates ``cand``); the node means of the ghost
     cells ``gids`` (``interface._ghost_node_means``), their state taken over; if the ghosts
@@ -1342,23 +1361,17 @@ def _rate_update_kernel(cand, active, area0, rho0, rho, h_factor, nu, support, x
     sound speeds where a list would change or a particle is past the EOS limit; (−2, ...)
     where the update and the EOS disagree (cannot happen: the separate stage raises)."""
     no = (0, np.empty((0, 2)), np.empty((0, 2)))
-    c = _bulk_sound_speed_kernel(prho, pp, prho0, pc0, ps, pgamma0)
-    for i in range(c.shape[0]):
-        pc[i] = c[i]
+    pc[:] = _bulk_sound_speed_kernel(prho, pp, prho0, pc0, ps, pgamma0)
     _, all_active, fits = _ghost_list_test(cand, active, area0, rho0, rho, h_factor, nu, ph,
-                                           support, px, xp0, x, xn0, d_ext, radius_g)
-    ng = gids.shape[0]
-    if not (all_active and fits) or ng == 0 or ng != ids_list.shape[0]:
+                                           kappa, px, xp0, x, xn0, d_ext, radius_g)
+    if not (all_active and fits and _same_ids(gids, ids_list)):
         return no
-    for k in range(ng):
-        if gids[k] != ids_list[k]:
-            return no
     xg, vg = _ghost_node_means(x, v, cells, gids)
-    if _needs_build_loop(px, xr0, ph, reach_r, xg, xg0, gh, reach_g, support, radius):
+    if _needs_build_loop(px, xr0, ph, reach_r, xg, xg0, gh, reach_g, kappa, radius):
         return no
     out = _rates_loop(px, pv, ph, pm, prho, pc, psdev, pp, pq, xg, vg, gh, gm, grho, gc,
                       gsdev, gp, gq, mirror_real, mirror_ghost, axi, r_min_factor, pi, pj,
-                      support, alpha, beta, eps, corrected, pm, axis_blend, cond_tol)
+                      kappa, alpha, beta, eps, corrected, pm, axis_blend, cond_tol)
     D, W, de, ev = out[0], out[1], out[5], out[6]
     status = _sph_update_kernel(prho, pe, pp, psdev, peps, pq, D, W, dt, de if pairwise else ev,
                                 de_prev, pairwise, prho0, pc0, ps, pgamma0, pG, pY0, prho_ref,
@@ -1372,12 +1385,13 @@ def _rate_update_kernel(cand, active, area0, rho0, rho, h_factor, nu, support, x
 
 @numba.njit(cache=True)
 def _force_rates_kernel(x, v, cells, cand, active, cell_mass, rho, p, q, sdev, rho0, c0, s,
-                        gamma0, area0, h_factor, nu, ids_before, px, pv, ph, pm, prho, pc,
-                        psdev, pp, pq, prho0, pc0, ps, pgamma0, xr0, reach_r, xg0, reach_g,
-                        radius, mirror_real, mirror_ghost, axi, r_min_factor, pi, pj, kappa,
+                        gamma0, area0, h_factor, nu, px, pv, ph, pm, prho, pc, psdev, pp, pq,
+                        prho0, pc0, ps, pgamma0, ids_before, xr0, reach_r, xg0, reach_g,
+                        radius, mirror_real, mirror_ghost, pi, pj, axi, r_min_factor, kappa,
                         alpha, beta, eps, corrected, axis_blend, cond_tol, bits,
                         n_nodes):  # pragma: no cover
-    """:meth:`Simulation._forces_one_call`: the particles' sound speeds into ``pc``
+    """:meth:`Simulation._forces_one_call` (the blocks of :meth:`Simulation._one_call_blocks`
+    from ``px`` on): the particles' sound speeds into ``pc``
     (``constitutive._bulk_sound_speed_kernel``), the ghosts of the cells ``cand``
     (``interface._ghost_fields``); if they are the ghosts ``ids_before`` of the neighbour
     list and it stands (``sph._needs_build_loop``), the rates (``sph._rates_loop``) and the
@@ -1385,20 +1399,11 @@ def _force_rates_kernel(x, v, cells, cand, active, cell_mass, rho, p, q, sdev, r
     are the cells). Returns (applied, dv/dt, de/dt, ghost ids, positions, velocities,
     deviators, the (6, k) field block, the nodal reaction); with applied False the rates
     and the reaction are empty."""
-    c = _bulk_sound_speed_kernel(prho, pp, prho0, pc0, ps, pgamma0)
-    for i in range(c.shape[0]):
-        pc[i] = c[i]
+    pc[:] = _bulk_sound_speed_kernel(prho, pp, prho0, pc0, ps, pgamma0)
     ids, xg, vg, sg, f = _ghost_fields(x, v, cells, cand, active, cell_mass, rho, p, q, sdev,
                                        rho0, c0, s, gamma0, area0, h_factor, nu)
-    ng = ids.shape[0]
-    same = ng > 0 and ng == ids_before.shape[0]
-    if same:
-        for k in range(ng):
-            if ids[k] != ids_before[k]:
-                same = False
-                break
-    if not same or _needs_build_loop(px, xr0, ph, reach_r, xg, xg0, f[5], reach_g, kappa,
-                                     radius):
+    if not _same_ids(ids, ids_before) or _needs_build_loop(px, xr0, ph, reach_r, xg, xg0,
+                                                           f[5], reach_g, kappa, radius):
         return (False, np.empty((0, 2)), np.empty(0), ids, xg, vg, sg, f,
                 np.empty((0, 2)))
     out = _rates_loop(px, pv, ph, pm, prho, pc, psdev, pp, pq, xg, vg, f[5], f[0], f[1], f[2],
@@ -1406,7 +1411,7 @@ def _force_rates_kernel(x, v, cells, cand, active, cell_mass, rho, p, q, sdev, r
                       kappa, alpha, beta, eps, corrected, pm, axis_blend, cond_tol)
     dv, de, ghost_force = out[4], out[5], out[8]
     external = np.zeros((n_nodes, 2))
-    _ghost_reaction_kernel(ids, 0, bits, cells, np.ascontiguousarray(ghost_force[:ng]),
+    _ghost_reaction_kernel(ids, 0, bits, cells, np.ascontiguousarray(ghost_force[:ids.shape[0]]),
                            external)
     return True, dv, de, ids, xg, vg, sg, f, external
 
