@@ -29,6 +29,7 @@ from mpi4py import MPI
 
 from fesph_fenicsx import Settings, Simulation
 from fesph_fenicsx.cases import rod_target_lattice, rod_target_scene
+from fesph_fenicsx.jit import compile_seconds
 from fesph_fenicsx.measures import rod_target_measures
 from fesph_fenicsx.output import (
     ParaViewWriter,
@@ -92,10 +93,12 @@ def run_one(comm, case: str, method: str, cell_size: float, figure_times, out_di
             shots[t_fig] = (label, *snapshot(sim.fe, sim.output_particles()))
 
     progress = Progress(comm, end_time, enabled=False if quiet else None)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), compile_seconds()
     with progress:
         sim.run(callback=lambda s: (progress.update(s), outputs(s)))
-    wall = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
+    # the time loop's wall time without the kernels compiled in it (none after set-up)
+    compiled = comm.allreduce(compile_seconds() - c0, op=MPI.MAX)
+    wall = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX) - compiled
     if writer is not None:
         writer.close()
     write_history_csv(out_dir / f"history_{method}.csv", sim.history, comm=comm)
@@ -107,9 +110,9 @@ def run_one(comm, case: str, method: str, cell_size: float, figure_times, out_di
         "at": {f"{t * 1e6:.0f}us": {k: (1e3 * v if k in ("tip_z", "rear_z", "rod_length",
                                                           "penetration") else v)
                                     for k, v in m.items()} for t, m in at.items()},
-        "steps": sim.n, "end_time_s": sim.t, "wall_time_s": wall,
+        "steps": sim.n, "end_time_s": sim.t, "wall_time_s": wall, "compile_time_s": compiled,
         "energy_error": sim.energy_error(), "ranks": comm.size,
-        "booked_J": {k: float(v) for k, v in sorted(sim.booked.items())},
+        "booked_J": {k: float(v) for k, v in sorted(sim.booked_totals().items())},
     }
     if comm.rank == 0 and not quiet:
         print(f"{case} / {method}: {wall:.1f} s, {sim.n} steps")

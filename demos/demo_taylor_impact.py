@@ -22,6 +22,7 @@ from mpi4py import MPI
 
 from fesph_fenicsx import Settings, Simulation
 from fesph_fenicsx.cases import TAYLOR_L0, taylor_scene
+from fesph_fenicsx.jit import compile_seconds
 from fesph_fenicsx.measures import gather_boundary_edges, taylor_measures
 from fesph_fenicsx.output import (
     ParaViewWriter,
@@ -110,10 +111,12 @@ def main(argv=None) -> dict:
                                  f"{args.method}, t = {sim.t * 1e6:.1f} us")
 
     progress = Progress(comm, args.end_time, enabled=False if args.quiet else None)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), compile_seconds()
     with progress:
         sim.run(callback=lambda s: (progress.update(s), outputs(s)))
-    wall = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
+    # the time loop's wall time without the kernels compiled in it (none after set-up)
+    compiled = comm.allreduce(compile_seconds() - c0, op=MPI.MAX)
+    wall = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX) - compiled
     if writer is not None:
         if not writer.times or sim.t > writer.times[-1]:
             writer.write(sim.t)
@@ -133,7 +136,7 @@ def main(argv=None) -> dict:
         "n_active_cells": comm.allreduce(int(sim.fe.active.sum())),
         "n_particles": P.n,
         **{f"n_particles_{t * 1e6:.0f}us": particles_at.get(t) for t in figure_times},
-        "steps": sim.n, "end_time_s": sim.t, "wall_time_s": wall,
+        "steps": sim.n, "end_time_s": sim.t, "wall_time_s": wall, "compile_time_s": compiled,
         "energy_error": sim.energy_error(), "ranks": comm.size,
     }
     write_history_csv(out_dir / "history.csv", sim.history, comm=comm)

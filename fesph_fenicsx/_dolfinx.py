@@ -100,42 +100,11 @@ def scatter_forward(vec) -> None:
     vec.scatter_forward()
 
 
-def adjacency_int32(data: np.ndarray, offsets: np.ndarray):
-    """A DOLFINx AdjacencyList of int32 from CSR arrays."""
-    return dolfinx.cpp.graph.AdjacencyList_int32(np.ascontiguousarray(data, dtype=np.int32),
-                                                 np.ascontiguousarray(offsets, dtype=np.int32))
-
-
-def cell_partitioner():
-    """The cell partitioner of the project's meshes: ``partition.band_partitioner`` (the
-    same split every time; DOLFINx's SCOTCH does not always split a mesh the same way),
-    unghosted from DOLFINx 0.7 on; 0.5 takes the ghost mode from ``create_mesh`` (and asks
-    the graph partitioner for ghosts whatever the mode)."""
-    from .partition import band_partitioner
-
-    if NEW_API:
-        return dolfinx.mesh.create_cell_partitioner(band_partitioner,
-                                                    dolfinx.mesh.GhostMode.none)
-    return dolfinx.mesh.create_cell_partitioner(band_partitioner)
-
-
 def model_to_mesh(model, comm, rank: int, gdim: int):
     """Collective. (mesh, cell tags, facet tags) from a gmsh model that lives on ``rank``,
-    partitioned by :func:`cell_partitioner`."""
-    if NEW_API:
-        out = dolfinx.io.gmshio.model_to_mesh(model, comm, rank, gdim=gdim,
-                                              partitioner=cell_partitioner())
-    else:  # 0.5's model_to_mesh takes no partitioner: hand one to its create_mesh
-        gmshio = dolfinx.io.gmshio
-        create = gmshio.create_mesh
-
-        def create_mesh(*args, **kwargs):
-            return create(*args, **kwargs, partitioner=cell_partitioner())
-        gmshio.create_mesh = create_mesh
-        try:
-            out = gmshio.model_to_mesh(model, comm, rank, gdim=gdim)
-        finally:
-            gmshio.create_mesh = create
+    partitioned by DOLFINx's default graph partitioner (SCOTCH in Debian's builds, with its
+    fixed default seed)."""
+    out = dolfinx.io.gmshio.model_to_mesh(model, comm, rank, gdim=gdim)
     if hasattr(out, "mesh"):  # DOLFINx >= 0.10 returns a MeshData tuple
         return out.mesh, out.cell_tags, out.facet_tags
     return out[0], out[1], out[2]
@@ -155,51 +124,51 @@ def create_p1_mesh(comm, cells, x, cell: str = "triangle"):
         import basix.ufl
 
         domain = ufl.Mesh(basix.ufl.element("Lagrange", cell, 1, shape=(gdim,)))
-        return dolfinx.mesh.create_mesh(comm, cells, x, domain, partitioner=cell_partitioner())
+        return dolfinx.mesh.create_mesh(comm, cells, x, domain)
     domain = ufl.Mesh(ufl.VectorElement("Lagrange", getattr(ufl, cell), 1, dim=gdim))
     return dolfinx.mesh.create_mesh(comm, cells, x, domain,
-                                    ghost_mode=dolfinx.mesh.GhostMode.none,
-                                    partitioner=cell_partitioner())
+                                    ghost_mode=dolfinx.mesh.GhostMode.none)
 
 
 def form(expr):
     return dolfinx.fem.form(expr)
 
 
+class CellValuesForm:
+    """A linear form L with one cell-wise coefficient ``fn`` (DG0, block size bs) that is
+    assembled many times from values the caller writes per cell into :attr:`cell_values`
+    (n_cells, bs): DOLFINx packs that coefficient into such an array anyway, so the array is
+    packed once here and handed to every assembly (without packing it again each time).
+    ``cell_dofs`` is each local cell's block dof in ``fn``. The layout DOLFINx packs is
+    checked with distinct values at construction; a DOLFINx that packs otherwise is an
+    error here, not a wrong force later."""
+
+    def __init__(self, L, fn, cell_dofs):
+        cpp_form = getattr(L, "_cpp_object", L)  # >= 0.7 packs the C++ form
+        coeffs = dolfinx.fem.assemble.pack_coefficients(cpp_form)
+        (key, arr), = coeffs.items()
+        n = fn.x.array.size
+        saved = fn.x.array.copy()
+        fn.x.array[:] = np.arange(1.0, n + 1.0)  # distinct values: the probe shows the layout
+        probe = dolfinx.fem.assemble.pack_coefficients(cpp_form)[key]
+        fn.x.array[:] = saved
+        expected = np.arange(1.0, n + 1.0).reshape(-1, arr.shape[1])[cell_dofs]
+        if probe.shape != expected.shape or not np.array_equal(probe, expected):
+            raise RuntimeError("this DOLFINx packs a DG0 coefficient in another layout than "
+                               "one row per cell: adapt _dolfinx.CellValuesForm")
+        self.L = L
+        self.cell_values = np.ascontiguousarray(arr)
+        self._coeffs = {key: self.cell_values}
+        self._constants = dolfinx.fem.assemble.pack_constants(cpp_form)
+
+    def assemble(self, b: npt.NDArray[np.float64]) -> None:
+        """Add the local contributions of L with the current :attr:`cell_values` into b."""
+        dolfinx.fem.assemble_vector(b, self.L, self._constants, self._coeffs)
+
+
 def assemble_vector_into(b: npt.NDArray[np.float64], L) -> None:
     """Add the local contributions of the compiled form L into the array b (owned + ghosts)."""
     dolfinx.fem.assemble_vector(b, L)
-
-
-def packed_cell_coefficients(L, fn, cell_dofs) -> tuple | None:
-    """Pre-packed coefficients for assembling L many times with the one cell-wise (DG0,
-    block size bs) coefficient ``fn``: (constants, coefficients dict, its (n_cells, bs) array)
-    so that the caller writes cell c's values into row c and skips DOLFINx's packing (a
-    tenth of an assembly). ``cell_dofs`` is each local cell's block dof in ``fn``. The layout
-    is checked here with distinct values, so a DOLFINx that packs differently gets None:
-    then assemble as usual."""
-    cpp_form = getattr(L, "_cpp_object", L)  # >= 0.7 packs the C++ form
-    coeffs = dolfinx.fem.assemble.pack_coefficients(cpp_form)
-    if len(coeffs) != 1:
-        return None
-    (key, arr), = coeffs.items()
-    n = fn.x.array.size
-    if arr.ndim != 2 or arr.shape[0] != len(cell_dofs) or n % arr.shape[1]:
-        return None
-    saved = fn.x.array.copy()
-    fn.x.array[:] = np.arange(1.0, n + 1.0)  # distinct values: the probe shows the layout
-    probe = dolfinx.fem.assemble.pack_coefficients(cpp_form)[key]
-    fn.x.array[:] = saved
-    if not np.array_equal(probe, np.arange(1.0, n + 1.0).reshape(-1, arr.shape[1])[cell_dofs]):
-        return None
-    arr = np.ascontiguousarray(arr)
-    return dolfinx.fem.assemble.pack_constants(cpp_form), {key: arr}, arr
-
-
-def assemble_vector_packed(b: npt.NDArray[np.float64], L, constants, coeffs) -> None:
-    """:func:`assemble_vector_into` with constants and coefficients packed by the caller
-    (see :func:`packed_cell_coefficients`)."""
-    dolfinx.fem.assemble_vector(b, L, constants, coeffs)
 
 
 def meshtags(msh, dim: int, indices, values):

@@ -106,46 +106,43 @@ STEEL = Material(
 PRESETS: dict[str, Material] = {m.name: m for m in (TAYLOR_STEEL, TUNGSTEN_ALLOY, STEEL)}
 
 
-@dataclass
+#: Rows of :attr:`PointParameters.table`, the parameter argument of the compiled kernels.
+RHO0, C0, S, GAMMA0, G, Y0, FAILURE_STRAIN, CONVERSION_STRAIN = range(8)
+
+
 class PointParameters:
-    """Material parameters gathered per material point (struct of arrays, shape (n,)).
+    """Material parameters gathered per material point (n points).
 
-    FE quadrature points and SPH particles carry the same arrays, so the constitutive update
-    never needs to know which discretisation called it.
+    FE quadrature points and SPH particles carry the same parameters, so the constitutive
+    update never needs to know which discretisation called it. The parameters are the rows
+    of one (8, n) array :attr:`table` (rows :data:`RHO0`, :data:`C0`, ... named in
+    :attr:`FIELDS`); the attributes ``rho0``, ``c0``, ``s``, ``gamma0`` (1), ``G``, ``Y0``
+    (Pa), ``failure_strain``, ``conversion_strain`` (1) are views of its rows.
     """
-
-    rho0: npt.NDArray[np.float64]
-    c0: npt.NDArray[np.float64]
-    s: npt.NDArray[np.float64]
-    gamma0: npt.NDArray[np.float64]
-    G: npt.NDArray[np.float64]
-    Y0: npt.NDArray[np.float64]
-    failure_strain: npt.NDArray[np.float64]
-    conversion_strain: npt.NDArray[np.float64]
 
     FIELDS = ("rho0", "c0", "s", "gamma0", "G", "Y0", "failure_strain", "conversion_strain")
 
-    def __post_init__(self) -> None:
-        # Contiguous float64 once here, so the compiled kernels take the arrays as they are.
-        for f in self.FIELDS:
-            setattr(self, f, np.ascontiguousarray(getattr(self, f), dtype=np.float64))
+    def __init__(self, table: npt.ArrayLike):
+        self.table = np.array(table, dtype=np.float64, order="C", ndmin=2)
+        if self.table.shape[0] != len(self.FIELDS):
+            raise ValueError(f"PointParameters: the table must have {len(self.FIELDS)} rows "
+                             f"({', '.join(self.FIELDS)}), got shape {self.table.shape}")
 
     @classmethod
     def gather(cls, materials: list[Material], index: npt.ArrayLike) -> PointParameters:
         """Parameters of ``materials[index[k]]`` for every point k."""
         index = np.asarray(index, dtype=np.int64)
-        table = {f: np.array([getattr(m, f) for m in materials], dtype=np.float64)
-                 for f in cls.FIELDS}
         if index.size and (index.min() < 0 or index.max() >= len(materials)):
             raise ValueError("PointParameters.gather: material index out of range")
-        return cls(**{f: table[f][index] for f in cls.FIELDS})
-
-    def take(self, idx: npt.ArrayLike) -> PointParameters:
-        return PointParameters(**{f: getattr(self, f)[idx] for f in self.FIELDS})
-
-    def append(self, other: PointParameters) -> PointParameters:
-        return PointParameters(**{f: np.concatenate([getattr(self, f), getattr(other, f)])
-                                  for f in self.FIELDS})
+        per_material = np.array([[getattr(m, f) for m in materials] for f in cls.FIELDS],
+                                dtype=np.float64).reshape(len(cls.FIELDS), len(materials))
+        return cls(per_material[:, index])
 
     def __len__(self) -> int:
-        return self.rho0.shape[0]
+        return self.table.shape[1]
+
+
+for _row, _field in enumerate(PointParameters.FIELDS):
+    setattr(PointParameters, _field, property(lambda self, r=_row: self.table[r],
+                                              doc=f"Row {_row} of the table."))
+del _row, _field

@@ -1,0 +1,104 @@
+"""Run settings (SI units) and the error a run stops with."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+from .. import constitutive
+from ..coupling.conversion import H_FACTOR
+from ..sph.rates import SPHOptions
+
+METHODS = ("fe", "sph", "coupled")
+
+
+class InstabilityError(RuntimeError):
+    """The run produced a non-finite value or an impossible state; the message says where."""
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Run settings (SI units).
+
+    Attributes:
+        method: "fe" (erosion), "sph" or "coupled".
+        end_time: simulated time to stop at, s.
+        cfl: Courant number, 0 < CFL <= 1 (default 0.5, ALGORITHM.md §3.1 [choice]).
+        rest_fraction: stop once the kinetic energy falls below this fraction of its
+            initial value (None: run to end_time).
+        Cq, Cl: quadratic and linear bulk-viscosity coefficients (§2.3).
+        history_interval: simulated time between history rows, s (None: end_time/400).
+        erosion: erode failed cells (§6); None means "only for method fe".
+        max_steps: safety limit on the number of steps.
+        dt_min_fraction: stop (InstabilityError) when the time step falls below this
+            fraction of the first one, as LS-DYNA's DTMIN does.
+        sph: options of the SPH rate evaluation (kernel, viscosity, momentum form).
+        h_factor: h₀ / (cell or lattice size), ALGORITHM.md §3.2 [choice] 1.2–1.5.
+        lattice: method "sph" only: body index -> (n_x, n_y) particle counts on a regular
+            lattice over the body (default: one particle per cell, same state as the cell).
+        convert_anywhere: method "coupled": convert past the conversion strain anywhere, not
+            only on a sliding surface (for comparison).
+        ghost_momentum: method "coupled": ghost cells act in the particles' momentum sums too,
+            and their push is returned to the FE nodes (momentum-conserving two-way
+            coupling); False: ghosts only complete the velocity gradient and the FE feels
+            the particles through the slide lines alone.
+        slide_positions: method "coupled": let the slide line also move particle and nodes
+            back onto the contact (eq. 3's positional step); off, it corrects velocities only
+            (a particle that appears overlapping its neighbours' cells is not kicked out).
+        sph_energy: how particles integrate their internal energy: "pairwise" (the rate of
+            the symmetric momentum form, which conserves total energy with it) or
+            "constitutive" (σ:D/ρ from the corrected D, as FE cells do, plus the viscous
+            heating). See benchmarks/MEASUREMENTS.md for the choice.
+    """
+
+    method: str = "fe"
+    end_time: float = 100e-6  # s
+    cfl: float = 0.5
+    rest_fraction: float | None = 0.01
+    Cq: float = constitutive.CQ_DEFAULT
+    Cl: float = constitutive.CL_DEFAULT
+    history_interval: float | None = None  # s
+    erosion: bool | None = None
+    max_steps: int = 10_000_000
+    dt_min_fraction: float = 1e-3
+    sph: SPHOptions = dataclasses.field(default_factory=SPHOptions)
+    h_factor: float = H_FACTOR
+    lattice: dict | None = None
+    sph_energy: str = "pairwise"
+    convert_anywhere: bool = False
+    ghost_momentum: bool = True
+    slide_positions: bool = False
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"Settings: field 'method' must be one of {METHODS}, "
+                             f"got {self.method!r}")
+        if not (self.end_time > 0 and math.isfinite(self.end_time)):
+            raise ValueError(f"Settings: field 'end_time' must be > 0 s, got {self.end_time!r}")
+        if not (0 < self.cfl <= 1):
+            raise ValueError(f"Settings: field 'cfl' must be in (0, 1], got {self.cfl!r}")
+        if self.rest_fraction is not None and not (0 < self.rest_fraction < 1):
+            raise ValueError("Settings: field 'rest_fraction' must be in (0, 1) or None, "
+                             f"got {self.rest_fraction!r}")
+        if self.Cq < 0 or self.Cl < 0:
+            raise ValueError("Settings: fields 'Cq' and 'Cl' must be >= 0")
+        if self.history_interval is not None and not self.history_interval > 0:
+            raise ValueError("Settings: field 'history_interval' must be > 0 s")
+        if not (0 < self.dt_min_fraction < 1):
+            raise ValueError("Settings: field 'dt_min_fraction' must be in (0, 1), "
+                             f"got {self.dt_min_fraction!r}")
+        if self.max_steps < 1:
+            raise ValueError("Settings: field 'max_steps' must be >= 1")
+        if not (self.h_factor > 0 and math.isfinite(self.h_factor)):
+            raise ValueError(f"Settings: field 'h_factor' (h0 / cell size) must be > 0, "
+                             f"got {self.h_factor!r}")
+        if self.sph_energy not in ("pairwise", "constitutive"):
+            raise ValueError("Settings: field 'sph_energy' must be 'pairwise' or "
+                             f"'constitutive', got {self.sph_energy!r}")
+        if self.lattice is not None and self.method != "sph":
+            raise ValueError("Settings: field 'lattice' is only for method 'sph'")
+
+    @property
+    def erode(self) -> bool:
+        return self.method == "fe" if self.erosion is None else self.erosion
