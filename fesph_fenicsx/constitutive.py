@@ -293,6 +293,7 @@ def pressure(rho: Array, e: Array, par: PointParameters) -> Array:
     out, bad = pressures(rho_, e_, _table(par, rho_))
     if bad >= 0:
         check_compression(rho_, par)
+        raise AssertionError(f"point {bad}: the EOS kernel and check_compression disagree")
     return out.reshape(shape)
 
 
@@ -359,3 +360,4 @@ def update(state: PointState, rho_new: Array, D: Array, W: Array, dt: float,
                         _f64(W), float(dt), q, fl, NO_POINTS)
     if bad >= 0:
         check_compression(rho_new, par)
+        raise AssertionError(f"point {bad}: the EOS kernel and check_compression disagree")

@@ -244,12 +244,13 @@ def any_within(q, pts, dist):  # pragma: no cover
 
 @kernel
 def pairs_between(xa, xb, r):  # pragma: no cover
-    """All index pairs (a, b) with |xa[a] − xb[b]| ≤ r (m), ordered by b, then by a: the
-    points of ``xa`` binned in cells of side r, each point of ``xb`` scans 3 × 3 cells
-    (counted once, then filled)."""
+    """All index pairs (a, b) with |xa[a] − xb[b]| ≤ r (m), grouped by b ascending (within
+    a b in the order of the grid's cells): the points of ``xa`` binned in cells of side r,
+    each point of ``xb`` scans 3 × 3 cells (counted once, then filled). r = 0 finds the
+    coincident points (through one cell); r < 0 or NaN none."""
     pa = np.empty(0, dtype=np.int64)
     pb = np.empty(0, dtype=np.int64)
-    if xa.shape[0] == 0 or xb.shape[0] == 0 or not r > 0.0:
+    if xa.shape[0] == 0 or xb.shape[0] == 0 or not r >= 0.0:
         return pa, pb
     fr = frame(xa, r)
     nx, ny = fr[3], fr[4]

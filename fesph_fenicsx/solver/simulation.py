@@ -335,8 +335,11 @@ class Simulation:
         return self.model.conversions
 
     def particle_radius(self) -> np.ndarray:
-        """Half the particle spacing h₀/(2 h_factor) of every particle, m."""
-        return self.model.particle_radius()
+        """Half the particle spacing h₀/(2 h_factor) of every particle, m (a read-only view of
+        the run's own array)."""
+        r = self.model.particle_radius().view()
+        r.flags.writeable = False
+        return r
 
     def n_particles(self) -> int:
         return self.model.particles.n

@@ -11,9 +11,10 @@ from __future__ import annotations
 import math
 from typing import Literal
 
-import numba
 import numpy as np
 import numpy.typing as npt
+
+from ..jit import kernel
 
 Array = npt.NDArray[np.float64]
 GeometryMode = Literal["axisymmetric", "plane_strain"]
@@ -32,7 +33,7 @@ def check_mode(mode: str) -> None:
         raise ValueError(f"geometry mode must be one of {GEOMETRY_MODES}, got {mode!r}")
 
 
-@numba.njit(cache=True)
+@kernel
 def w_shape(q):  # pragma: no cover
     """The cubic B-spline without its normalisation: 1 − 3/2 q² + 3/4 q³ for q < 1,
     (2 − q)³/4 for 1 ≤ q < 2, 0 beyond."""
@@ -43,7 +44,7 @@ def w_shape(q):  # pragma: no cover
     return 0.0
 
 
-@numba.njit(cache=True)
+@kernel
 def dw_shape(q):  # pragma: no cover
     """d(:func:`w_shape`)/dq: −3q + 9/4 q² for q < 1, −3/4 (2 − q)² for 1 ≤ q < 2, 0 beyond."""
     if q < 1.0:
@@ -53,14 +54,14 @@ def dw_shape(q):  # pragma: no cover
     return 0.0
 
 
-@numba.njit(cache=True)
+@kernel
 def eq2(h0, rho0, rho, nu):  # pragma: no cover
     """Paper eq. (2): h = h₀ (ρ₀/ρ)^(1/ν), m."""
     ratio = rho0 / rho
     return h0 * (math.sqrt(ratio) if nu == 2.0 else ratio ** (1.0 / nu))
 
 
-@numba.njit(cache=True)
+@kernel
 def _kernel_values(r, h, derivative):  # pragma: no cover
     out = np.empty(r.shape[0])
     for k in range(r.shape[0]):
@@ -72,7 +73,7 @@ def _kernel_values(r, h, derivative):  # pragma: no cover
     return out
 
 
-@numba.njit(cache=True)
+@kernel
 def _eq2_values(h0, rho0, rho, nu):  # pragma: no cover
     out = np.empty(h0.shape[0])
     for k in range(h0.shape[0]):

@@ -297,6 +297,8 @@ def pair_loop(pi, pj, n, fields, opt, mring, first_ghost, acc, gs, fr):  # pragm
     function that reads them cost 25 % more; benchmarks/MEASUREMENTS.md)."""
     pt, se, art = fields
     kappa, corrected, reaction = opt[2], opt[6], mring.shape[0] > 0
+    if pi.shape[0] == 0:
+        return 0
     n_active, a = 0, -1
     s00 = s01 = s10 = s11 = v00 = v01 = v10 = v11 = fs0 = fs1 = fv0 = fv1 = es = ev = 0.0
     xa0 = xa1 = ha = Va = ma = ra = ca = va0 = va1 = ta0 = ta1 = ta2 = 0.0
@@ -519,6 +521,9 @@ class RateEvaluation:
         search, args = self.search, self._args
         g = no_ghosts() if ghosts is None else ghosts
         mat = par.table if par is not None else _NO_PARAMETERS
+        if par is not None and mat.shape[1] != particles.n:
+            raise ValueError(f"compute_rates: the parameter table has {mat.shape[1]} "
+                             f"columns for {particles.n} particles")
         kin, stress, c = particles.kin, particles.stress, particles.c
         points = (kin, stress, c, mat, g.kin, g.stress, g.c, g.ids)
         ok, acc, gs, fr, n_active = pair_sums(*points, search.pairs, search.reference,

@@ -94,7 +94,11 @@ class ParticleStage:
         bad = integrate.update(P.state, P.history, model.particle_parameters().table,
                                (rates.D, rates.W), float(dt), energy,
                                (P.h, P.h0, P.rho0, self.nu))
-        if bad >= 0:
+        if bad >= 0 and not (np.isfinite(rates.D[bad]).all() and np.isfinite(P.v[bad]).all()):
+            model.report(f"particle {bad} (id {int(P.id[bad])}) at x = {P.x[bad]} m: its "
+                         f"velocity {P.v[bad]} m/s or strain rate is not finite (the "
+                         f"accelerations went unstable)")
+        elif bad >= 0:
             rho = P.rho[bad] * (1.0 - 0.5 * dt * np.trace(rates.D[bad]))
             rho /= 1.0 + 0.5 * dt * np.trace(rates.D[bad])
             par = model.particle_parameters()
