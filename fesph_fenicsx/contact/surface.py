@@ -24,6 +24,11 @@ def allgather(comm, obj) -> list:
     return [obj] if comm.size == 1 else comm.allgather(obj)
 
 
+def joined(parts: list) -> np.ndarray:
+    """The arrays of :func:`allgather` joined (the one array itself on a single rank)."""
+    return parts[0] if len(parts) == 1 else np.concatenate(parts)
+
+
 def boundary_segments(cells: npt.ArrayLike, active: npt.ArrayLike | None = None,
                       x: npt.ArrayLike | None = None) -> IntArray:
     """Oriented boundary edges of the active region of a triangle mesh (one rank's cells).
@@ -103,7 +108,7 @@ class BoundaryTracker:
         if mask.shape != (self._n_local,):
             raise ValueError(f"BoundaryTracker: the mask has shape {mask.shape}, the rank "
                              f"has {self._n_local} cells")
-        sel = np.concatenate(allgather(self.comm, mask))
+        sel = joined(allgather(self.comm, mask))
         return edges_used_once(self._edges, self._edge_id, self._n_edges, sel)
 
 
@@ -154,6 +159,24 @@ def _node_maps(gids, global_node, n_owned):  # pragma: no cover
     owned = local[local < n_owned]
     mine = owned[np.argsort(at[owned], kind="mergesort")]
     return mine, local, pos
+
+
+@kernel
+def _gather_order(g, gids):  # pragma: no cover
+    """The order that sorts the gathered ids ``g`` into ``gids``, whether ``g`` is in that
+    order already, and whether the sorted ``g`` equals ``gids``."""
+    in_order = g.shape[0] == gids.shape[0]
+    for k in range(g.shape[0] if in_order else 0):
+        if g[k] != gids[k]:
+            in_order = False
+            break
+    order = np.arange(g.shape[0]) if in_order else np.argsort(g, kind="mergesort")
+    covered = g.shape[0] == gids.shape[0]
+    for k in range(g.shape[0] if covered else 0):
+        if g[order[k]] != gids[k]:
+            covered = False
+            break
+    return order, in_order, covered
 
 
 def sorted_lookup(ids: IntArray, query: IntArray) -> tuple[IntArray, BoolArray]:
@@ -207,11 +230,9 @@ class NodeExchange:
         if maps is None:
             maps = _node_maps(self.gid, fe.global_node, fe.n_owned_nodes)
         self.mine, self.local, self.pos = maps
-        parts = allgather(fe.comm, fe.global_node[self.mine])
-        g = parts[0] if len(parts) == 1 else np.concatenate(parts)
-        self._in_order = bool(np.array_equal(g, self.gid))
-        self.order = np.arange(g.size) if self._in_order else np.argsort(g, kind="stable")
-        if not np.array_equal(g[self.order], self.gid):
+        g = joined(allgather(fe.comm, fe.global_node[self.mine]))
+        self.order, self._in_order, covered = _gather_order(g, self.gid)
+        if not covered:
             raise ValueError("NodeExchange: the owners of the nodes do not cover gids")
 
     @classmethod
@@ -231,10 +252,8 @@ class NodeExchange:
 
     def positions(self, fe) -> Array:
         """Collective. The nodes' current positions (the x of :meth:`gather`)."""
-        parts = allgather(self.comm, fe.x[self.mine])
-        if len(parts) == 1 and self._in_order:
-            return parts[0]
-        return np.concatenate(parts)[self.order]
+        x = joined(allgather(self.comm, fe.x[self.mine]))
+        return x if self._in_order else x[self.order]
 
     def scatter(self, fe, x: Array, v: Array) -> None:
         """Write gathered positions and velocities back into the rank's local nodes, with

@@ -22,7 +22,7 @@ from ..contact.surface import sorted_unique
 from ..contact.walls import wall_gap
 from ..grid import any_within, points_in_cells
 from ..jit import kernel
-from ..sph.kernel import smoothing_length
+from ..sph.kernel import NU, eq2
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -34,16 +34,18 @@ H_FACTOR = 1.5
 
 
 @kernel
-def _cell_particles(cells, fe_nodes, shares, h_factor, state, history):  # pragma: no cover
+def _cell_particles(cells, fe_nodes, shares, h_params, state, history):  # pragma: no cover
     """The gathers and sums of :func:`cell_particle_data`: ``fe_nodes`` = (vertices, x, v),
-    ``shares`` = (node shares, A₀), ``state`` = (ρ, e, p, s), ``history`` = (ε̄ᵖ, q)."""
+    ``shares`` = (node shares, A₀, ρ₀), ``h_params`` = (h_factor, ν of eq. 2), ``state`` =
+    (ρ, e, p, s), ``history`` = (ε̄ᵖ, q)."""
     nodes, x, v = fe_nodes
-    share, area0 = shares
+    share, area0, rho0 = shares
+    h_factor, nu = h_params
     rho, e, p, sdev = state
     eps_p = history[0]
     k = cells.shape[0]
-    m_o, x_o, v_o, h0_o, e_o = np.empty(k), np.empty((k, 2)), np.empty((k, 2)), np.empty(k), \
-        np.empty(k)
+    m_o, x_o, v_o, h0_o, h_o, e_o = np.empty(k), np.empty((k, 2)), np.empty((k, 2)), \
+        np.empty(k), np.empty(k), np.empty(k)
     for i in range(k):
         c = cells[i]
         a, b, d = nodes[c, 0], nodes[c, 1], nodes[c, 2]
@@ -59,8 +61,9 @@ def _cell_particles(cells, fe_nodes, shares, h_factor, state, history):  # pragm
         for j in range(2):
             x_o[i, j] = ((x[a, j] + x[b, j]) + x[d, j]) / 3.0
         h0_o[i] = h_factor * np.sqrt(area0[c])
+        h_o[i] = eq2(h0_o[i], rho0[c], rho[c], nu)
         e_o[i] = e[c] + (0.5 * ke2 - 0.5 * (mx * mx + my * my) / mass) / mass
-    return m_o, x_o, v_o, h0_o, e_o, rho[cells], p[cells], sdev[cells], eps_p[cells]
+    return m_o, x_o, v_o, (h0_o, h_o), e_o, rho[cells], p[cells], sdev[cells], eps_p[cells]
 
 
 def cell_particle_data(fe, cells: npt.ArrayLike, h_factor: float = H_FACTOR) -> dict:
@@ -76,12 +79,10 @@ def cell_particle_data(fe, cells: npt.ArrayLike, h_factor: float = H_FACTOR) -> 
     if cells.size and (cells.min() < 0 or cells.max() >= fe.n_cells):
         raise IndexError(f"cell_particle_data: cells must be in 0..{fe.n_cells - 1}")
     st = fe.state
-    m, x, v, h0, e, rho, p, sdev, eps_p = _cell_particles(
-        cells, (fe.cells, fe.x, fe.v), (fe.node_share, fe.area0), float(h_factor), st.arrays,
-        st.history)
-    rho0 = fe.par.rho0[cells]
-    return {"m": m, "rho": rho, "rho0": rho0, "x": x, "v": v,
-            "h": smoothing_length(h0, rho0, rho, fe.scene.mode), "h0": h0,
+    m, x, v, (h0, h), e, rho, p, sdev, eps_p = _cell_particles(
+        cells, (fe.cells, fe.x, fe.v), (fe.node_share, fe.area0, fe.par.rho0),
+        (float(h_factor), NU[fe.scene.mode]), st.arrays, st.history)
+    return {"m": m, "rho": rho, "rho0": fe.par.rho0[cells], "x": x, "v": v, "h": h, "h0": h0,
             "mat": fe.material_index[cells], "body": fe.body[cells], "sdev": sdev, "p": p,
             "q": np.zeros(cells.size), "e": e, "eps_p": eps_p, "source": fe.input_cell[cells]}
 
@@ -100,7 +101,7 @@ def allgather_particle_data(comm, data: dict) -> dict:
     if "source" in out:
         order = np.argsort(out["source"], kind="stable")
         if not (order[1:] > order[:-1]).all():
-            out = {key: val[order] for key, val in out.items()}
+            out = {key: val[order] if np.ndim(val) else val for key, val in out.items()}
     return out
 
 

@@ -226,15 +226,19 @@ def fe_ghosts(fe, cells: IntArray, h_factor: float) -> GhostSet:
 @kernel
 def _reaction(ids, cells, force, out):  # pragma: no cover
     """Add a third of each ghost's force to its cell's nodes (the ghost sits at the
-    centroid: φ_a = 1/3 each), vertex slot by vertex slot."""
+    centroid: φ_a = 1/3 each), vertex slot by vertex slot: a slot's shares are summed per
+    node first, then added."""
     part = np.zeros((out.shape[0], 2))
     for a in range(3):
-        part[:] = 0.0
         for g in range(ids.shape[0]):
             node = cells[ids[g], a]
             part[node, 0] += force[g, 0] / 3.0
             part[node, 1] += force[g, 1] / 3.0
-        out += part
+        for g in range(ids.shape[0]):  # (a node's sum goes in once: then it is zero)
+            node = cells[ids[g], a]
+            out[node, 0] += part[node, 0]
+            out[node, 1] += part[node, 1]
+            part[node, 0] = part[node, 1] = 0.0
 
 
 def ghost_reaction(fe, ghosts: GhostSet | None, ghost_force: Array) -> Array:

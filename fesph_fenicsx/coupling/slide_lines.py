@@ -18,7 +18,7 @@ from mpi4py import MPI
 
 from ..contact.segments import XI_TOL_DEFAULT, best_contacts, shifted_segments
 from ..contact.slide_line import check_masses, slide_line_kernel
-from ..contact.surface import NodeExchange
+from ..contact.surface import NodeExchange, put_rows
 from ..contact.walls import wall_gap
 from ..grid import VerletPairs, points_in_cells, verlet_pairs
 from ..jit import kernel
@@ -98,17 +98,21 @@ def find_particle_contacts(particles, surface, R, ref, pairs, settings):  # prag
 
 
 @kernel
-def correct_particles(particles, R, hits, walls, nodes, surface, move):  # pragma: no cover
+def correct_particles(particles, R, hits, walls, nodes, surface, move, fe_nodes, maps
+                      ):  # pragma: no cover
     """The contacts of :func:`particle_contacts` corrected by eq. 3 in particle order
     (:func:`~fesph_fenicsx.contact.slide_line.slide_line_kernel`): the slave is the point of
     the disc's surface nearest the segment (mass ∞ if the particle touches a wall).
 
     ``particles`` = (x, v, m, radius), ``hits`` = (best segment, depth, inside a cell),
     ``nodes`` = (x, v, m) of the surface, ``surface`` = (segments, pushed-out normals).
-    Particle and node velocities are updated in place, positions too with ``move``.
-    Returns (status, particles, segments, energy per pair): status −1 if applied; k ≥ 0 if
-    pair k has a mass ≤ 0 or NaN (or all three infinite), nothing modified; −2 − k if pair
-    k is degenerate (pairs before it applied)."""
+    Particle and node velocities are updated in place, positions too with ``move``; the
+    nodes are written back into the rank's FE nodes ``fe_nodes`` = (x, v, held components)
+    by ``maps`` = (local rows, rows in ``nodes``) (:func:`~fesph_fenicsx.contact.surface.
+    put_rows`). Returns (status, particles, segments, energy taken out, J): status −1 if
+    applied; k ≥ 0 if pair k has a mass ≤ 0 or NaN (or all three infinite), nothing
+    modified; −2 − k if pair k is degenerate (pairs before it applied, nothing written
+    back)."""
     px, pv, pm, reach = particles
     xn, vn, mn = nodes
     seg, nrm = surface
@@ -126,18 +130,22 @@ def correct_particles(particles, R, hits, walls, nodes, surface, move):  # pragm
         m1, m2 = mn[seg[sg[c], 0]], mn[seg[sg[c], 1]]
         if (not ms[c] > 0.0 or not m1 > 0.0 or not m2 > 0.0
                 or (np.isinf(ms[c]) and np.isinf(m1) and np.isinf(m2))):
-            return c, sl, sg, energy
+            return c, sl, sg, 0.0
     xm = xn if move else xn.copy()
     status = slide_line_kernel((xs, vs, ms), (xm, vn, mn), (np.arange(count), seg, sg),
                                energy, np.zeros(count, dtype=np.bool_), 0.0)
     if status != -1:
-        return -2 - status, sl, sg, energy
+        return -2 - status, sl, sg, 0.0
+    total = 0.0
     for c in range(count):
         p, k = sl[c], sg[c]
         pv[p, 0], pv[p, 1] = vs[c, 0], vs[c, 1]
         if move:
             px[p, 0], px[p, 1] = xs[c, 0] + reach[p] * nrm[k, 0], xs[c, 1] + reach[p] * nrm[k, 1]
-    return -1, sl, sg, energy
+        total += energy[c]
+    if count:
+        put_rows(fe_nodes, xn, vn, maps[0], maps[1])
+    return -1, sl, sg, total
 
 
 class ParticleSlideLines:
@@ -194,9 +202,9 @@ class ParticleSlideLines:
         inside = np.zeros(P.n, dtype=bool)
         if ask.size:
             inside[ask] = self._in_active_cells(P.x[ask])
-        status, sl, sg, energy = correct_particles((P.x, P.v, P.m, reach), R,
-                                                   (best_k, best_d, inside), model.walls,
-                                                   (xn, vn, mn), (seg, nrm), self.move)
+        status, sl, sg, energy = correct_particles(
+            (P.x, P.v, P.m, reach), R, (best_k, best_d, inside), model.walls, (xn, vn, mn),
+            (seg, nrm), self.move, (fe.x, fe.v, fe.fixed), (exchange.local, exchange.pos))
         if status >= 0:  # a massless point: report it as slide_line_apply does
             xs = P.x[sl] - reach[sl, None] * nrm[sg]
             gap = np.array([wall_gap(x[0], x[1], model.walls) for x in P.x[sl]])
@@ -207,10 +215,7 @@ class ParticleSlideLines:
             raise ValueError(f"slide lines: pair {k} (particle {int(sl[k])}, segment "
                              f"{int(sg[k])}) is degenerate: zero-length segment or no "
                              f"movable point; pairs 0..{k - 1} were applied")
-        if sl.size == 0:
-            return
-        exchange.scatter(fe, xn, vn)
-        model.ledger.particles["slide_line"] += float(energy.sum())
+        model.ledger.particles["slide_line"] += energy
         self.pairs_corrected += int(sl.size)
 
     def _in_active_cells(self, x: np.ndarray) -> np.ndarray:

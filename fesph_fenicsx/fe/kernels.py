@@ -225,8 +225,8 @@ def predict(nodes, f, masses, steps, fixed_flat, walls, n_owned):  # pragma: no 
     ``steps`` = (Δt, Δt̄). Returns the work the walls take out of the owned nodes, J."""
     x, v, x_old, v_old = nodes
     dt, dt_avg = steps
-    x_old[:] = x
-    v_old[:] = v
+    for i in range(x.shape[0]):  # (loops: a slice copy costs a microsecond more per call)
+        x_old[i, 0], x_old[i, 1], v_old[i, 0], v_old[i, 1] = x[i, 0], x[i, 1], v[i, 0], v[i, 1]
     predict_velocity(v_old, f, masses, dt_avg, fixed_flat, v)
     work = wall_constraint(x, v_old, v, masses[0], _NO_REACH, n_owned, dt, walls)
     for i in range(x.shape[0]):
@@ -265,6 +265,26 @@ def lumped_mass(cells, share, active, n_nodes):  # pragma: no cover
                 mass[cells[c, a]] += share[c, a]
                 count[cells[c, a]] += 1
     return mass, count
+
+
+@kernel
+def mass_state(mass, count):  # pragma: no cover
+    """(mass, node active, 1/m) from the summed nodal masses (kg), in place of ``mass``: a
+    node with no active cell here (``count``) whose sum is round-off (< 1e-12 of the
+    largest) is massless; a massless node has 1/m = 0 (outside the FE system)."""
+    tol = 1e-300
+    for a in range(mass.shape[0]):
+        tol = max(tol, mass[a])
+    tol *= 1e-12
+    active = np.empty(mass.shape[0], dtype=np.bool_)
+    inv = np.zeros(mass.shape[0])
+    for a in range(mass.shape[0]):
+        if count[a] == 0 and mass[a] < tol:
+            mass[a] = 0.0
+        active[a] = mass[a] > 0.0
+        if active[a]:
+            inv[a] = 1.0 / mass[a]
+    return mass, active, inv
 
 
 @kernel

@@ -100,6 +100,7 @@ class FESolid:
         for k, tag in enumerate(self.body_tags):
             self.v[self.cells[self.body == k].ravel()] = scene.bodies[tag].velocity
         self._nodal_fn = dolfinx.fem.Function(self.V)  # scratch for nodal sums
+        self._ones = np.ones((self.n_cells, 3))  # (the shares that count cells)
         self.mass = np.zeros(self.n_nodes)
         self.update_mass()
         self.fixed = self._constraint_mask(scene)
@@ -211,23 +212,32 @@ class FESolid:
         kernels.set_geometry(self._geometry_x, self.geo_of_node, self.x)
 
     # -- mass, constraints, forces --------------------------------------------------------
-    def nodal_sum(self, per_cell_node: Array) -> Array:
-        """Collective. Σ over the cells (of every rank) at each local node (owned and ghost)
-        of a per-cell, per-node value (n_cells, 3)."""
+    def _complete(self, local: Array) -> Array:
+        """Collective. Per-node sums of this rank's cells (n_nodes,) completed with the other
+        ranks' (ghost contributions added into their owners, the totals copied back to the
+        ghosts); one rank has nothing to exchange."""
+        if self.comm.size == 1:
+            return local
         arr = self._nodal_fn.x.array.reshape(-1, 2)
-        arr[:, 0] = np.bincount(self.cells.ravel(), weights=per_cell_node.ravel(),
-                                minlength=self.n_nodes)
-        arr[:, 1] = 0.0
+        arr[:, 0], arr[:, 1] = local, 0.0
         _dolfinx.scatter_reverse_add(self._nodal_fn.x)  # ghost contributions -> owners
         _dolfinx.scatter_forward(self._nodal_fn.x)  # owners' totals -> ghosts
         return arr[:, 0].copy()
+
+    def nodal_sum(self, per_cell_node: Array) -> Array:
+        """Collective. Σ over the cells (of every rank) at each local node (owned and ghost)
+        of a per-cell, per-node value (n_cells, 3)."""
+        return self._complete(np.bincount(self.cells.ravel(), weights=per_cell_node.ravel(),
+                                          minlength=self.n_nodes))
 
     def nodes_of(self, cells_mask: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:
         """Collective. Nodes (owned and ghost) touched by a cell in the mask on any rank."""
         if np.asarray(cells_mask).dtype != np.bool_:
             raise ValueError(f"FESolid.nodes_of: 'cells_mask' must be a boolean mask of the "
                              f"cells, got dtype {np.asarray(cells_mask).dtype}")
-        return self.nodal_sum(np.repeat(cells_mask.astype(float)[:, None], 3, axis=1)) > 0.5
+        local = kernels.lumped_mass(self.cells, self._ones, np.ascontiguousarray(cells_mask),
+                                    self.n_nodes)[0]
+        return self._complete(local) > 0.5
 
     def update_mass(self) -> None:
         """Collective. Lumped nodal mass from the active cells' shares, summed over the ranks;
@@ -235,16 +245,8 @@ class FESolid:
         massless, and a massless node is outside the FE system (1/m = 0)."""
         local, count = kernels.lumped_mass(self.cells, self.node_share, self.active,
                                            self.n_nodes)
-        arr = self._nodal_fn.x.array.reshape(-1, 2)
-        arr[:, 0], arr[:, 1] = local, 0.0
-        _dolfinx.scatter_reverse_add(self._nodal_fn.x)  # ghost contributions -> owners
-        _dolfinx.scatter_forward(self._nodal_fn.x)  # owners' totals -> ghosts
-        mass = arr[:, 0].copy()
-        tol = 1e-12 * max(1e-300, float(mass.max(initial=0.0)))
-        mass[(count == 0) & (mass < tol)] = 0.0
-        self.mass = mass
-        self.node_active = mass > 0.0
-        self.inv_mass = np.divide(1.0, mass, out=np.zeros_like(mass), where=self.node_active)
+        self.mass, self.node_active, self.inv_mass = kernels.mass_state(self._complete(local),
+                                                                        count)
 
     def _constraint_mask(self, scene: Scene) -> npt.NDArray[np.bool_]:
         """(n_nodes, 2) mask of velocity components held at zero."""
