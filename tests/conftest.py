@@ -1,4 +1,5 @@
-"""Shared fixtures: the communicator and small rectangular scenes on DOLFINx meshes.
+"""Shared fixtures: the communicator, small rectangle scenes on DOLFINx meshes, and the
+paper's runs that several test files read (session-scoped: each is run once per session).
 
 Every fixture here is collective-safe: it builds the same global mesh on every rank of
 ``MPI.COMM_WORLD`` and tags it from positions only, so the suite runs unchanged under
@@ -7,17 +8,24 @@ Every fixture here is collective-safe: it builds the same global mesh on every r
 
 from __future__ import annotations
 
+import math
+
 import dolfinx.mesh
 import numpy as np
 import pytest
 from mpi4py import MPI
 
 from fesph_fenicsx import _dolfinx
+from fesph_fenicsx.cases import TAYLOR_L0, taylor_scene
 from fesph_fenicsx.materials import TAYLOR_STEEL
+from fesph_fenicsx.measures import gather_boundary_edges, taylor_measures
 from fesph_fenicsx.scene import GEOMETRY_MODES, Body, Scene
+from fesph_fenicsx.solver import InstabilityError, Settings, Simulation
 
 BODY_TAG = 1  # cell tag of the one body of a rectangle scene
 AXIS_TAG = 1  # facet tag of the side x[0] = 0 (the symmetry axis in axisymmetric mode)
+#: The paper's SPH lattice of the Taylor bar (10 × 63 = 630 particles), per resolution step.
+TAYLOR_LATTICE = (10, 63)
 
 
 @pytest.fixture
@@ -79,14 +87,14 @@ def rectangle_tags(msh, cell_values=None):
 
 
 def rectangle_scene(comm, mode: str, n=(4, 6), extent=(4e-3, 6e-3), material=TAYLOR_STEEL,
-                    velocity=(0.0, 0.0), distorted: bool = False, **mesh_kw) -> Scene:
+                    velocity=(0.0, 0.0), distorted: bool = False, walls=(), **mesh_kw) -> Scene:
     """Collective. A one-body scene on a rectangle; the side x[0] = 0 is the axis in
     axisymmetric mode and free in plane strain."""
     msh = rectangle_mesh(comm, n, extent, distorted=distorted, **mesh_kw)
     ct, ft = rectangle_tags(msh)
     boundaries = {AXIS_TAG: "axis"} if mode == "axisymmetric" else {}
     return Scene.from_dolfinx(msh, ct, ft, {BODY_TAG: Body(material, velocity)}, boundaries,
-                              mode=mode)
+                              mode=mode, walls=walls)
 
 
 @pytest.fixture
@@ -111,17 +119,63 @@ def make_tags():
     return rectangle_tags
 
 
-def assert_parallel_equals_serial(run, keys=("L", "D", "W"), rel_tol=5e-3):
-    """Under mpirun: ``run(comm)`` on COMM_WORLD equals the same run repeated by each rank on
-    COMM_SELF (a serial run) within ``rel_tol`` on ``keys``. Skips serially (the suite runs
-    again under mpirun)."""
-    import math
+def taylor_measures_of(sim: Simulation) -> dict:
+    """Collective. Table 1's L, D, W (mm) of a Taylor run, from the outline of its active
+    cells and its particles."""
+    P = sim.particles
+    m = taylor_measures(gather_boundary_edges(sim.fe), wall_z=0.0, L0=TAYLOR_L0,
+                        points=P.x if P.n else None,
+                        point_radius=float(sim.particle_radius().mean()) if P.n else 0.0)
+    return {k: 1e3 * v for k, v in m.items()}
 
-    import pytest
-    from mpi4py import MPI
 
+def run_taylor(comm, method: str, resolution: int = 1) -> dict:
+    """Collective. The Taylor impact of §4.1 to rest (KE < 1 % of KE₀) with one method
+    (pure SPH on the paper's lattice): L, D, W (mm), the energy error, the time and steps,
+    the particle and active-cell counts, the kinetic-energy fraction at the end, the stage
+    calls and the error message if the run stopped."""
+    lattice = ({0: tuple(resolution * c for c in TAYLOR_LATTICE)} if method == "sph"
+               else None)
+    sim = Simulation(taylor_scene(comm, resolution),
+                     Settings(method=method, end_time=150e-6, lattice=lattice))
+    error = None
+    try:
+        sim.run()
+    except InstabilityError as err:
+        error = str(err)
+    fe = sim.fe
+    area = fe.area()[fe.active]
+    return {**taylor_measures_of(sim), "energy_error": sim.energy_error(), "t": sim.t,
+            "steps": sim.n, "particles": sim.particles.n, "error": error,
+            "end_time": sim.settings.end_time,
+            "ke_fraction": sim.kinetic_energy() / sim.KE0,
+            "active_cells": comm.allreduce(int(fe.active.sum())),
+            "min_area": comm.allreduce(float(area.min(initial=math.inf)), op=MPI.MIN),
+            "calls": dict(sim.timers.calls)}
+
+
+@pytest.fixture(scope="session")
+def taylor():
+    """Session-scoped: ``taylor(method, resolution=1, serial=False)`` -> :func:`run_taylor`
+    on COMM_WORLD (or COMM_SELF with ``serial``), each run once per session."""
+    runs: dict[tuple, dict] = {}
+
+    def get(method: str, resolution: int = 1, serial: bool = False) -> dict:
+        key = (method, resolution, serial)
+        if key not in runs:
+            runs[key] = run_taylor(MPI.COMM_SELF if serial else MPI.COMM_WORLD, method,
+                                   resolution)
+        return runs[key]
+    return get
+
+
+def skip_unless_parallel() -> None:
+    """Skip serially: the comparison needs ``mpirun`` (the suite runs again under it)."""
     if MPI.COMM_WORLD.size == 1:
         pytest.skip("needs mpirun -n 2 (the suite runs again under mpirun)")
-    par, ser = run(MPI.COMM_WORLD), run(MPI.COMM_SELF)
+
+
+def assert_close(par: dict, ser: dict, keys=("L", "D", "W"), rel_tol: float = 5e-3) -> None:
+    """``par`` and ``ser`` agree on ``keys`` within ``rel_tol``."""
     for k in keys:
         assert math.isclose(par[k], ser[k], rel_tol=rel_tol), (k, par, ser)

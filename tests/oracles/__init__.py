@@ -1,0 +1,1 @@
+"""Compiled kernels against plain NumPy oracles (oracle_numpy.py), at stated tolerances."""
