@@ -148,6 +148,33 @@ def correct_particles(particles, R, hits, walls, nodes, surface, move, fe_nodes,
     return -1, sl, sg, total
 
 
+@kernel
+def slide_pass(particles, surface, R, ref, pairs, settings, walls, move, fe_nodes, maps,
+               inside):  # pragma: no cover
+    """The stage's compiled part in one call: :func:`find_particle_contacts`, then
+    :func:`correct_particles` unless a zero-length segment stops it, no particle hit, or
+    some contact awaits the in-cell test (``inside`` of no row: not made yet).
+    ``particles`` = (x, v, m, radius), ``surface`` = (node x, v, m of the surface, segments).
+
+    Returns (zero-length segment or −1, normals, the Verlet list's new state, the particles
+    that await the in-cell test, whether any hit, whether the correction ran, and
+    :func:`correct_particles`' status, particles, segments and energy)."""
+    px, reach = particles[0], particles[3]
+    xn, vn, mn, seg = surface
+    bad, nrm, listed, (best_k, best_d, ask, hit) = find_particle_contacts(
+        (px, reach), (xn, seg), R, ref, pairs, settings)
+    none = np.zeros(0, dtype=np.int64)
+    if bad >= 0 or not hit or (ask.shape[0] > 0 and inside.shape[0] == 0):
+        return bad, nrm, listed, ask, hit, False, -1, none, none, 0.0
+    hits = (best_k, best_d, inside if inside.shape[0] else np.zeros(px.shape[0], np.bool_))
+    status, sl, sg, energy = correct_particles(particles, R, hits, walls, (xn, vn, mn),
+                                               (seg, nrm), move, fe_nodes, maps)
+    return bad, nrm, listed, ask, hit, True, status, sl, sg, energy
+
+
+_NOT_TESTED = np.zeros(0, dtype=np.bool_)
+
+
 class ParticleSlideLines:
     """The coupled method's slide lines between the particles and the FE surface (module
     docstring). The surface (its nodes' exchange and its segments, without those on the
@@ -191,20 +218,21 @@ class ParticleSlideLines:
         reach = model.particle_radius()
         R = model.particle_radius_max()
         pairs = self._candidates
-        bad, nrm, listed, (best_k, best_d, ask, hit) = find_particle_contacts(
-            (P.x, reach), (xn, seg), R, *pairs.state(self._version))
+        args = ((P.x, P.v, P.m, reach), (xn, vn, mn, seg), R)
+        rest = (model.walls, self.move, (fe.x, fe.v, fe.fixed), (exchange.local, exchange.pos))
+        bad, nrm, listed, ask, hit, done, status, sl, sg, energy = slide_pass(
+            *args, *pairs.state(self._version), *rest, _NOT_TESTED)
         if bad >= 0:
             raise ValueError(f"slide lines: FE surface segment {bad} (global nodes "
                              f"{gids[seg[bad]].tolist()}) has zero length")
         pairs.adopt(self._version, listed)
         if not hit:
             return
-        inside = np.zeros(P.n, dtype=bool)
-        if ask.size:
+        if not done:  # contacts the distance does not decide: the in-cell test, again
+            inside = np.zeros(P.n, dtype=bool)
             inside[ask] = self._in_active_cells(P.x[ask])
-        status, sl, sg, energy = correct_particles(
-            (P.x, P.v, P.m, reach), R, (best_k, best_d, inside), model.walls, (xn, vn, mn),
-            (seg, nrm), self.move, (fe.x, fe.v, fe.fixed), (exchange.local, exchange.pos))
+            status, sl, sg, energy = slide_pass(
+                *args, *pairs.state(self._version), *rest, inside)[6:]
         if status >= 0:  # a massless point: report it as slide_line_apply does
             xs = P.x[sl] - reach[sl, None] * nrm[sg]
             gap = np.array([wall_gap(x[0], x[1], model.walls) for x in P.x[sl]])

@@ -1,7 +1,8 @@
 """SPH rates with the corrected derivative of the paper's eq. (1) (ALGORITHM.md §2.3, §3.2).
 
 :func:`compute_rates` is the one entry point. It is two compiled passes, with the sums added
-over the ranks in between when the pairs are split over ranks:
+over the ranks in between when the pairs are split over ranks (on one rank the two passes
+are one call, :func:`both_passes`):
 
 1. :func:`pair_sums`: the neighbour list's reuse test (a stale list is reported, and the
    caller updates it), the bulk sound speeds, the extended points (real, mirrored, ghost,
@@ -478,6 +479,22 @@ def finish(acc, gs, kin, stress, opt, reactions):  # pragma: no cover
 
 
 @kernel
+def both_passes(kin, stress, c, mat, gkin, gstress, gc, gids, pairs, ref, ids0, limits, opt
+                ):  # pragma: no cover
+    """:func:`pair_sums` then :func:`finish`, for a list whose pairs are all this rank's
+    (nothing to add over ranks in between): (ok, the results of :func:`finish`, active
+    pairs); ok False, and nothing computed, when the list is stale."""
+    ok, acc, gs, fr, n_active = pair_sums(kin, stress, c, mat, gkin, gstress, gc, gids,
+                                          pairs, ref, ids0, limits, opt)
+    if not ok:
+        t, v = np.zeros((0, 3, 3)), np.zeros((0, 2))
+        return False, (t, t, np.zeros((0, 2, 2)), np.zeros(0), v, np.zeros(0), np.zeros(0),
+                       np.zeros(0, dtype=np.bool_), v), 0
+    reactions = (fr, kin[0].shape[0] + pairs[2].shape[0], gkin[0].shape[0], pairs[3])
+    return True, finish(acc, gs, kin, stress, opt, reactions), n_active
+
+
+@kernel
 def ghost_forces(fr, first, ng, mirror_ghost):  # pragma: no cover
     """The ghosts' reactions (ng, 2), N: rows first..first + ng of ``fr``, each mirrored
     ghost's (the rows after them) added to its ghost with r reflected."""
@@ -526,23 +543,29 @@ class RateEvaluation:
                              f"columns for {particles.n} particles")
         kin, stress, c = particles.kin, particles.stress, particles.c
         points = (kin, stress, c, mat, g.kin, g.stress, g.c, g.ids)
-        ok, acc, gs, fr, n_active = pair_sums(*points, search.pairs, search.reference,
-                                              search.ghost_ids, search.limits, args)
+        # The pairs split over ranks: pass 1 here, its sums added over the ranks, then pass 2.
+        passes = pair_sums if search.comm is not None else both_passes
+        out = passes(*points, search.pairs, search.reference, search.ghost_ids,
+                     search.limits, args)
         seconds, rebuilt = 0.0, False
-        if not ok:  # the list is stale: extend or rebuild it, then sum
+        if not out[0]:  # the list is stale: extend or rebuild it, then sum
             t0 = time.perf_counter()
             rebuilt = search.update(particles.x, particles.h, self.mode, g.x, g.h, g.ids,
                                     particles.id)
             seconds = time.perf_counter() - t0
-            ok, acc, gs, fr, n_active = pair_sums(*points, search.pairs, search.reference,
-                                                  search.ghost_ids, search.limits, args)
+            out = passes(*points, search.pairs, search.reference, search.ghost_ids,
+                         search.limits, args)
         search.n_calls += 1
-        if search.comm is not None:  # this rank's pairs only: add the sums over the ranks
-            acc, gs, n_active = _sum_over_ranks(search.comm, acc, gs, n_active)
         pairs = search.pairs
+        if search.comm is not None:
+            _, acc, gs, fr, n_active = out
+            acc, gs, n_active = _sum_over_ranks(search.comm, acc, gs, n_active)
+            results = finish(acc, gs, kin, stress, args,
+                             (fr, particles.n + pairs[2].shape[0], g.x.shape[0], pairs[3]))
+        else:
+            _, results, n_active = out
+        D, W, L, drho, dv, de, ev, bad, ghost_force = results
         nmr, ng = pairs[2].shape[0], g.x.shape[0]
-        D, W, L, drho, dv, de, ev, bad, ghost_force = finish(
-            acc, gs, kin, stress, args, (fr, particles.n + nmr, ng, pairs[3]))
         return Rates(D=D, W=W, L=L, drho_dt=drho, dv_dt=dv, de_dt=de, de_visc_dt=ev,
                      fallback=bad, ghost_force=ghost_force,
                      n_pairs=int(n_active), n_candidates=search.n_candidates,
