@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+from .checks import check_memory
 from .materials import STEEL, TAYLOR_STEEL, TUNGSTEN_ALLOY, Material
 from .scene import Body, RigidWall, Scene
 
@@ -48,6 +49,7 @@ def taylor_scene(comm, resolution: int = 1, diagonal: str = "alternate",
         raise ValueError(f"taylor_scene: diagonal must be one of {sorted(DIAGONALS)}, got "
                          f"{diagonal!r}")
     nr, nz = (resolution * n for n in TAYLOR_PAPER_RESOLUTION)
+    check_memory(comm, 2 * nr * nz, f"taylor_scene: resolution {resolution}")
     return Scene.from_file(
         mesh_path("taylor_bar.geo"), comm,
         bodies={"bar": Body(material, (0.0, -v0))},
@@ -109,6 +111,8 @@ def rod_target_scene(comm, case: str = "plate", cell_size: float = 1e-3,
               "nr": nr, "nz": max(1, round(ROD_LENGTH / cell_size)), "nti": nr,
               "nto": _graded_count(Rt - ROD_RADIUS, cell_size, g),
               "ntz": _graded_count(H, cell_size, g), "pto": g, "ptz": g}
+    check_memory(comm, 2 * (params["nr"] * params["nz"] + (params["nti"] + params["nto"])
+                            * params["ntz"]), f"rod_target_scene: cell_size {cell_size!r} m")
     return Scene.from_file(
         mesh_path("rod_plate.geo"), comm,
         bodies={"rod": Body(rod, (0.0, -float(v0))), "target": Body(target)},

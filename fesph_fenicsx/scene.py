@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 from mpi4py import MPI
 
-from . import _dolfinx
+from . import _dolfinx, checks
 from .materials import Material
 
 GEOMETRY_MODES = ("axisymmetric", "plane_strain")
@@ -130,8 +130,9 @@ class Scene:
         own = idx < n_local
         tagged[idx[own]] = val[own]
         tags_present = set().union(*comm.allgather(set(np.unique(tagged).tolist())))
+        cell_counts = {}
         for tag in self.bodies:
-            count = comm.allreduce(int(np.count_nonzero(tagged == tag)))
+            count = cell_counts[tag] = comm.allreduce(int(np.count_nonzero(tagged == tag)))
             if count == 0:
                 raise ValueError(f"Scene: physical group {self.body_names.get(tag, tag)!r} "
                                  f"(tag {tag}) names no cells")
@@ -161,7 +162,27 @@ class Scene:
                    if bad.size else "")
             msgs = [m for m in comm.allgather(msg) if m]
             raise ValueError(f"Scene: degenerate (zero-area) cell: {msgs[0]}")
-        self._check_walls(x[:, :2], geo, tagged[:geo.shape[0]])
+        x2 = np.ascontiguousarray(x[:, :2])
+        body = tagged[:geo.shape[0]]
+        checks.check_folded_cells(self.msh, x2)
+        checks.check_overlapping_bodies(comm, x2, geo, body, {t: self.body_names.get(t, t)
+                                                              for t in self.bodies})
+        self._check_walls(x2, geo, body)
+        self._warn(x2, geo, body, cell_counts)
+
+    def _warn(self, x, geo, body, cell_counts) -> None:
+        """Collective. Warnings (rank 0) for a body in several pieces and for values far
+        from what impact problems in SI units use."""
+        names = {t: self.body_names.get(t, f"body{t}") for t in self.bodies}
+        for tag, k in checks.body_pieces(self.msh, geo, body, sorted(self.bodies)).items():
+            if k > 1:
+                checks.warn_rank0(
+                    self.comm, f"Scene: body {names[tag]!r} is in {k} unconnected pieces "
+                    "(nodes duplicated along a line?): a body has no contact with itself, so "
+                    "its pieces pass through each other; merge the nodes (gmsh: Coherence) "
+                    "or make each piece a body of its own")
+        extents = checks.body_extents(self.comm, x, geo, body, sorted(self.bodies))
+        checks.warn_implausible(self.comm, self.bodies, names, extents, cell_counts)
 
     def _check_walls(self, x, geo, tagged) -> None:
         """Collective. No rigid wall may cut a body (nodes more than a tolerance on both of
@@ -226,13 +247,20 @@ class Scene:
 
     @classmethod
     def from_gmsh(cls, model, comm, bodies: dict, boundaries: dict | None = None,
-                  mode: str = "axisymmetric", walls=(), rank: int = 0) -> Scene:
-        """Collective. A scene from a meshed gmsh model living on ``rank``."""
-        names = None
+                  mode: str = "axisymmetric", walls=(), rank: int = 0,
+                  source: str = "gmsh model") -> Scene:
+        """Collective. A scene from a gmsh model living on ``rank`` (meshed here in 2D if it
+        has no surface elements). ``source`` names it in error messages."""
+        names = problem = None
         if comm.rank == rank:
-            names = {model.getPhysicalName(d, t): t for d, t in model.getPhysicalGroups()}
-            if model.mesh.getElements(2)[0] is None or not len(model.mesh.getElements(2)[0]):
-                model.mesh.generate(2)
+            try:
+                names = {model.getPhysicalName(d, t): t for d, t in model.getPhysicalGroups()}
+                if not len(model.mesh.getElements(2)[0]):
+                    model.mesh.generate(2)
+                problem = checks.gmsh_model_problem(model)
+            except Exception as err:  # gmsh raises Exception with its last error
+                problem = f"gmsh: {err}"
+        checks.raise_collective(comm, problem, f"Scene: {source}: ")
         names = comm.bcast(names, root=rank)
         msh, ct, ft = _dolfinx.model_to_mesh(model, comm, rank, gdim=2)
         return cls.from_dolfinx(msh, ct, ft, bodies, boundaries, mode, walls, names)
@@ -245,15 +273,23 @@ class Scene:
         path = Path(path)
         if not comm.bcast(path.is_file() if comm.rank == rank else None, root=rank):
             raise FileNotFoundError(f"Scene: mesh file {str(path)!r} does not exist")
+        source = f"mesh file {str(path)!r}"
         with gmsh_session(comm, rank) as gmsh:
+            problem = None
             if comm.rank == rank:
-                for k, v in (parameters or {}).items():
-                    gmsh.onelab.setNumber(f"Parameters/{k}", [float(v)])
-                gmsh.open(str(path))
-                if path.suffix == ".geo":
-                    gmsh.model.mesh.generate(2)
+                problem = checks.mesh_file_problem(path)
+            if comm.rank == rank and not problem:
+                try:
+                    for k, v in (parameters or {}).items():
+                        gmsh.onelab.setNumber(f"Parameters/{k}", [float(v)])
+                    gmsh.open(str(path))
+                    if path.suffix == ".geo":
+                        gmsh.model.mesh.generate(2)
+                except Exception as err:  # gmsh's last error (a syntax error: file, line)
+                    problem = f"gmsh cannot read it: {err}"
+            checks.raise_collective(comm, problem, f"Scene: {source}: ")
             return cls.from_gmsh(gmsh.model if comm.rank == rank else None, comm, bodies,
-                                 boundaries, mode, walls, rank)
+                                 boundaries, mode, walls, rank, source)
 
 
 @contextlib.contextmanager

@@ -18,11 +18,15 @@ import numpy as np
 import numpy.typing as npt
 from mpi4py import MPI
 
+from ..checks import check_memory, warn_rank0
 from ..contact.surface import sorted_unique
 from ..contact.walls import wall_gap
 from ..grid import any_within, points_in_cells
 from ..jit import kernel
 from ..sph.kernel import NU, eq2
+
+#: A lattice whose spacings differ by more than this factor gets a warning.
+LATTICE_ASPECT = 3.0
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -195,12 +199,19 @@ def lattice_particle_data(fe, body: int, counts: tuple[int, int],
         raise ValueError(f"lattice: particle counts must be >= 2 in each direction (a kernel "
                          f"needs neighbours), got {counts!r} for body {body}")
     comm = fe.comm
+    check_memory(comm, nx * ny, f"Settings.lattice {counts!r} of body {body}")
     sel = fe.body == body
     tri = np.concatenate(comm.allgather(fe.x[fe.cells[sel]]))
     if tri.shape[0] == 0:
         raise ValueError(f"lattice: body {body} has no cells")
     lo, hi = tri.reshape(-1, 2).min(axis=0), tri.reshape(-1, 2).max(axis=0)
     dx, dy = (hi[0] - lo[0]) / nx, (hi[1] - lo[1]) / ny
+    if max(dx / dy, dy / dx) > LATTICE_ASPECT:
+        warn_rank0(comm, f"Settings.lattice {counts!r} of body {body}: the spacings "
+                         f"{dx:.3g} x {dy:.3g} m are {max(dx / dy, dy / dx):.3g} times apart "
+                         f"(the body is {hi[0] - lo[0]:.3g} x {hi[1] - lo[1]:.3g} m); a "
+                         "kernel of h = h_factor sqrt(dx dy) then has too few neighbours one "
+                         "way: choose counts in the body's proportions")
     gx = lo[0] + (np.arange(nx) + 0.5) * dx
     gy = lo[1] + (np.arange(ny) + 0.5) * dy
     pts = np.stack(np.meshgrid(gx, gy, indexing="ij"), axis=-1).reshape(-1, 2)
