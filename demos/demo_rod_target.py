@@ -22,23 +22,24 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
 from mpi4py import MPI
 
-from fesph_fenicsx import Settings, Simulation
+from fesph_fenicsx import InstabilityError, Settings, Simulation, cli
 from fesph_fenicsx.cases import rod_target_lattice, rod_target_scene
 from fesph_fenicsx.jit import compile_seconds
 from fesph_fenicsx.measures import rod_target_measures
 from fesph_fenicsx.output import (
+    HistoryCSV,
     ParaViewWriter,
     Progress,
     check_writable,
     save_comparison_png,
     save_deformation_png,
     snapshot,
-    write_history_csv,
 )
 
 # -
@@ -62,10 +63,11 @@ CASES = {
 
 
 def run_one(comm, case: str, method: str, cell_size: float, figure_times, out_dir: Path,
-            quiet: bool, n_paraview: int, sph_energy: str) -> tuple[dict, dict]:
+            quiet: bool, n_paraview: int, sph_energy: str, velocity: float | None
+            ) -> tuple[dict, dict]:
     """One method: the run, its figures and history. Returns its summary and, per figure
     time, a snapshot of what the figures draw (for the side-by-side panels)."""
-    scene = rod_target_scene(comm, case, cell_size)
+    scene = rod_target_scene(comm, case, cell_size, v0=velocity)
     lattice = rod_target_lattice(case, cell_size) if method == "sph" else None
     end_time = max(figure_times)
     sim = Simulation(scene, Settings(method=method, end_time=end_time, rest_fraction=None,
@@ -78,8 +80,10 @@ def run_one(comm, case: str, method: str, cell_size: float, figure_times, out_di
         writer = ParaViewWriter(comm, out_dir / f"paraview_{method}", sim.fe,
                                 sim.output_particles())
     pv = {"next": 0.0, "dt": end_time / n_paraview if n_paraview else None}
+    history = HistoryCSV(out_dir / f"history_{method}.csv", comm)  # written as the run goes
 
     def outputs(sim: Simulation) -> None:
+        history.update(sim.history)
         if writer is not None and sim.t >= pv["next"] * (1 - 1e-9):
             writer.particles = sim.output_particles()
             writer.write(sim.t)
@@ -94,14 +98,19 @@ def run_one(comm, case: str, method: str, cell_size: float, figure_times, out_di
 
     progress = Progress(comm, end_time, enabled=False if quiet else None)
     t0, c0 = time.perf_counter(), compile_seconds()
+    stopped = None  # the message of a run stopped as unstable
     with progress:
-        sim.run(callback=lambda s: (progress.update(s), outputs(s)))
+        try:
+            sim.run(callback=lambda s: (progress.update(s), outputs(s)))
+        except InstabilityError as err:  # (raised alike on every rank)
+            stopped = str(err)
     # the time loop's wall time without the kernels compiled in it (none after set-up)
     compiled = comm.allreduce(compile_seconds() - c0, op=MPI.MAX)
     wall = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX) - compiled
     if writer is not None:
         writer.close()
-    write_history_csv(out_dir / f"history_{method}.csv", sim.history, comm=comm)
+    history.update(sim.history)
+    history.close()
     summary = {
         "method": method, "cell_size_m": cell_size,
         "n_cells": comm.allreduce(int(sim.fe.n_cells)),
@@ -110,26 +119,32 @@ def run_one(comm, case: str, method: str, cell_size: float, figure_times, out_di
         "at": {f"{t * 1e6:.0f}us": {k: (1e3 * v if k in ("tip_z", "rear_z", "rod_length",
                                                           "penetration") else v)
                                     for k, v in m.items()} for t, m in at.items()},
-        "status": sim.status, "steps": sim.n, "end_time_s": sim.t, "wall_time_s": wall,
+        "status": "unstable" if stopped else sim.status, "stopped": stopped,
+        "signal": sim.interrupted_by or None, "steps": sim.n, "end_time_s": sim.t,
+        "wall_time_s": wall,
         "compile_time_s": compiled,
         "energy_error": sim.energy_error(), "ranks": comm.size,
         "booked_J": {k: float(v) for k, v in sorted(sim.booked_totals().items())},
     }
-    if comm.rank == 0 and not quiet:
+    if comm.rank == 0 and not quiet and stopped is None:
         print(f"{case} / {method}: {wall:.1f} s, {sim.n} steps")
         print(sim.timers.table(wall))
     return summary, shots
 
 
 def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(description="tungsten rod into a steel plate or half-space")
+    p = argparse.ArgumentParser(description="A tungsten rod into a steel plate (§4.2) or "
+                                "half-space (§4.3) of Wang, Wang & Bian 2007; writes "
+                                "OUT/summary.json, histories, figures and ParaView series")
     p.add_argument("--case", default="plate", choices=sorted(CASES))
     p.add_argument("--methods", nargs="+", choices=["fe", "sph", "coupled"],
                    help="default: the paper's methods for the case")
-    p.add_argument("--cell-size", type=float, help="m, for every method (default: the "
-                   "paper's resolution per method)")
-    p.add_argument("--times", type=float, nargs="+", help="figure times, s (default: the "
-                   "paper's); the runs end at the last one")
+    p.add_argument("--cell-size", type=cli.positive("m"), help="m, for every method "
+                   "(default: the paper's resolution per method)")
+    p.add_argument("--velocity", type=cli.positive("m/s"),
+                   help="impact speed, m/s (default: the case's, 1500 or 4000)")
+    p.add_argument("--times", type=cli.end_time, nargs="+", help="figure times, s (default: "
+                   "the paper's); the runs end at the last one")
     p.add_argument("--out", type=Path, help="default: out_rod_<case>")
     p.add_argument("--paraview", type=int, default=10,
                    help="ParaView outputs per method over the run (0: none)")
@@ -138,7 +153,9 @@ def main(argv=None) -> dict:
     # coupled half-space run collapses at 6.4 µs (benchmarks/MEASUREMENTS.md).
     p.add_argument("--sph-energy", choices=["pairwise", "constitutive"],
                    default="constitutive", help="Settings.sph_energy (default: constitutive)")
-    args = p.parse_args(argv)
+    args = cli.parse(p, argv)
+    if args.paraview < 0:
+        p.error(f"argument --paraview: must be >= 0, got {args.paraview}")
     comm = MPI.COMM_WORLD
     case = CASES[args.case]
     out_dir = check_writable(comm, args.out or Path(f"out_rod_{args.case}"))
@@ -150,14 +167,17 @@ def main(argv=None) -> dict:
         size = args.cell_size or case["cell_size"][method]
         results[method], shots[method] = run_one(comm, args.case, method, size, times,
                                                  out_dir, args.quiet, args.paraview,
-                                                 args.sph_energy)
+                                                 args.sph_energy, args.velocity)
+        if results[method]["status"] == "interrupted":
+            break  # (the methods not run yet are left out)
     # The methods side by side at each figure time (the paper's layout).
     for t in times:
         panels = [shots[m][t] for m in methods if t in shots[m]]
         if panels:
             save_comparison_png(out_dir / f"comparison_{t * 1e6:.0f}us.png", panels)
+    worst = max(results.values(), key=lambda r: cli.exit_status(r["status"], r["signal"] or 0))
     summary = {"case": args.case, "figure_times_s": list(times), "sph_energy": args.sph_energy,
-               "methods": results}
+               "status": worst["status"], "signal": worst["signal"], "methods": results}
     if comm.rank == 0:
         (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
         if not args.quiet:
@@ -166,4 +186,5 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    result = main()
+    sys.exit(cli.exit_status(result["status"], result["signal"] or 0))

@@ -15,7 +15,7 @@ from pathlib import Path
 
 from mpi4py import MPI
 
-from fesph_fenicsx import Settings, Simulation
+from fesph_fenicsx import Settings, Simulation, cli
 from fesph_fenicsx.cases import TAYLOR_L0, taylor_scene
 from fesph_fenicsx.measures import gather_boundary_edges, taylor_measures
 from fesph_fenicsx.output import check_writable, save_comparison_png
@@ -32,9 +32,9 @@ out = Path("out_taylor_compare")
 
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description="fe / sph / coupled Taylor impact side by side")
-    p.add_argument("--time", type=float, default=t_compare, help="s")
-    p.add_argument("--out", type=Path, default=out)
-    args = p.parse_args(argv)
+    p.add_argument("--time", type=cli.end_time, default=t_compare, help="s")
+    p.add_argument("--out", type=Path, default=out, help="output folder")
+    args = cli.parse(p, argv)
     comm = MPI.COMM_WORLD
     out_dir = check_writable(comm, args.out)  # fails now, not after the runs
 

@@ -15,21 +15,22 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
 from mpi4py import MPI
 
-from fesph_fenicsx import Settings, Simulation
-from fesph_fenicsx.cases import TAYLOR_L0, taylor_scene
+from fesph_fenicsx import InstabilityError, Settings, Simulation, cli
+from fesph_fenicsx.cases import TAYLOR_L0, TAYLOR_V0, taylor_scene
 from fesph_fenicsx.jit import compile_seconds
 from fesph_fenicsx.measures import gather_boundary_edges, taylor_measures
 from fesph_fenicsx.output import (
+    HistoryCSV,
     ParaViewWriter,
     Progress,
     check_writable,
     save_deformation_png,
-    write_history_csv,
 )
 
 # -
@@ -38,6 +39,7 @@ from fesph_fenicsx.output import (
 # +
 method = "coupled"  # "coupled" (the paper's method), "fe" (erosion) or "sph"
 resolution = 1  # 1 = the paper's 7 x 47 quads split into 658 triangles (0.54 mm)
+velocity = TAYLOR_V0  # m/s, impact speed (the paper: 221 m/s)
 diagonal = "alternate"  # how each quad is split: "alternate" or "right"
 end_time = 150e-6  # s, upper bound; the run stops earlier once the bar is at rest
 cfl = 0.5  # Courant number
@@ -61,13 +63,21 @@ def taylor_history(sim: Simulation) -> dict:
 
 
 def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__)
+    p = argparse.ArgumentParser(description="Taylor impact of a steel bar on a rigid wall "
+                                "(Wang, Wang & Bian 2007, §4.1); writes OUT/summary.json, "
+                                "history.csv, figures and a ParaView series")
     p.add_argument("--method", default=method, choices=["fe", "sph", "coupled"])
-    p.add_argument("--resolution", type=int, default=resolution)
+    p.add_argument("--resolution", type=cli.positive("refinement of 7 x 47 quads",
+                                                     integer=True), default=resolution,
+                   help="1: the paper's 7 x 47 quads (658 triangles of 0.54 mm)")
     p.add_argument("--diagonal", default=diagonal, choices=["alternate", "right"])
-    p.add_argument("--end-time", type=float, default=end_time, help="s")
-    p.add_argument("--cfl", type=float, default=cfl)
-    p.add_argument("--out", type=Path, default=out)
+    p.add_argument("--velocity", type=cli.positive("m/s"), default=velocity,
+                   help="impact speed, m/s (default 221)")
+    p.add_argument("--end-time", type=cli.end_time, default=end_time,
+                   help="s, upper bound (default 150e-6); the run stops at rest")
+    p.add_argument("--cfl", type=cli.positive("Courant number"), default=cfl,
+                   help="Courant number, 1 (default 0.5)")
+    p.add_argument("--out", type=Path, default=out, help="output folder")
     p.add_argument("--no-rest-stop", action="store_true",
                    help="run to --end-time even when the bar is at rest")
     p.add_argument("--paraview", type=int, default=n_paraview,
@@ -75,7 +85,14 @@ def main(argv=None) -> dict:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--particles-per-cell", action="store_true",
                    help="method sph: one particle per cell instead of the 10 x 63 lattice")
-    args = p.parse_args(argv)
+    p.add_argument("--checkpoint-every", type=cli.end_time, metavar="DT",
+                   help="s of simulated time between checkpoints (OUT/checkpoints/)")
+    p.add_argument("--restart", type=Path, metavar="PATH",
+                   help="continue the run saved in this checkpoint (its settings: method, "
+                   "end time, CFL; pass the same --resolution, --diagonal, --velocity)")
+    args = cli.parse(p, argv)
+    if args.paraview < 0:
+        p.error(f"argument --paraview: must be >= 0, got {args.paraview}")
     comm = MPI.COMM_WORLD
 
     # Pure SPH uses the paper's lattice (63 × 10 = 630 particles at resolution 1); one
@@ -87,16 +104,23 @@ def main(argv=None) -> dict:
                         lattice=lattice)
     out_dir = check_writable(comm, args.out)  # fails now, not after the run
 
-    # ## The scene and the run
-    scene = taylor_scene(comm, args.resolution, args.diagonal)
-    sim = Simulation(scene, settings, history_measures=taylor_history)
+    # ## The scene and the run (or the run a checkpoint saved)
+    if args.restart:
+        sim = Simulation.restart(args.restart, comm, history_measures=taylor_history)
+    else:
+        scene = taylor_scene(comm, args.resolution, args.diagonal, v0=args.velocity)
+        sim = Simulation(scene, settings, history_measures=taylor_history)
+    end = sim.settings.end_time
     writer = (ParaViewWriter(comm, out_dir, sim.fe, sim.output_particles())
               if args.paraview else None)
-    pv_dt = args.end_time / max(args.paraview, 1)
-    pending = {"pv": 0.0, "figs": [t for t in figure_times if t < args.end_time]}
+    history = HistoryCSV(out_dir / "history.csv", comm)  # written as the run goes
+    pv_dt = end / max(args.paraview, 1)
+    pending = {"pv": sim.t, "figs": [t for t in figure_times if sim.t < t < end],
+               "checkpoint": sim.t + (args.checkpoint_every or float("inf"))}
     particles_at = {}  # figure time -> particle count (the paper reports counts at its times)
 
     def outputs(sim: Simulation) -> None:
+        history.update(sim.history)
         for t_fig in figure_times:
             if t_fig not in particles_at and sim.t >= t_fig:
                 particles_at[t_fig] = sim.particles.n
@@ -108,45 +132,63 @@ def main(argv=None) -> dict:
             t_fig = pending["figs"].pop(0)
             save_deformation_png(out_dir / f"deformation_{t_fig * 1e6:.0f}us.png", sim.fe,
                                  sim.output_particles(),
-                                 f"{args.method}, t = {sim.t * 1e6:.1f} us")
+                                 f"{sim.settings.method}, t = {sim.t * 1e6:.1f} us")
+        if sim.t >= pending["checkpoint"]:
+            sim.checkpoint(out_dir / "checkpoints" / f"t{sim.t * 1e6:010.4f}us.pkl")
+            pending["checkpoint"] += args.checkpoint_every
 
-    progress = Progress(comm, args.end_time, enabled=False if args.quiet else None)
+    progress = Progress(comm, end, enabled=False if args.quiet else None)
     t0, c0 = time.perf_counter(), compile_seconds()
+    stopped = None  # the message of a run stopped as unstable
     with progress:
-        sim.run(callback=lambda s: (progress.update(s), outputs(s)))
+        try:
+            sim.run(callback=lambda s: (progress.update(s), outputs(s)))
+        except InstabilityError as err:  # (raised alike on every rank)
+            stopped = str(err)
     # the time loop's wall time without the kernels compiled in it (none after set-up)
     compiled = comm.allreduce(compile_seconds() - c0, op=MPI.MAX)
     wall = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX) - compiled
+    # What an interrupt must not lose comes first: the ParaView files, the history, the
+    # summary (mpirun kills its ranks soon after it forwards a SIGINT or SIGTERM).
     if writer is not None:
-        if not writer.times or sim.t > writer.times[-1]:
+        if stopped is None and (not writer.times or sim.t > writer.times[-1]):
             writer.write(sim.t)
         writer.close()
-    save_deformation_png(out_dir / "deformation_final.png", sim.fe, sim.output_particles(),
-                         f"{args.method}, final, t = {sim.t * 1e6:.1f} us")
+    history.update(sim.history)
+    history.close()
 
     # ## Table 1's measures, from the outline of the deformed bar
     P = sim.particles
-    m = taylor_measures(gather_boundary_edges(sim.fe), wall_z=0.0, L0=TAYLOR_L0,
-                        points=P.x if P.n else None,
-                        point_radius=float(sim.particle_radius().mean()) if P.n else 0.0)
+    m = ({"L": None, "D": None, "W": None} if stopped else
+         taylor_measures(gather_boundary_edges(sim.fe), wall_z=0.0, L0=TAYLOR_L0,
+                         points=P.x if P.n else None,
+                         point_radius=float(sim.particle_radius().mean()) if P.n else 0.0))
     summary = {
-        "method": args.method, "resolution": args.resolution, "diagonal": args.diagonal,
-        "L_mm": 1e3 * m["L"], "D_mm": 1e3 * m["D"], "W_mm": 1e3 * m["W"],
+        "method": sim.settings.method, "resolution": args.resolution,
+        "diagonal": args.diagonal, "restart": str(args.restart) if args.restart else None,
+        "velocity_m_s": args.velocity,
+        **{f"{k}_mm": None if v is None else 1e3 * v for k, v in m.items()},
         "n_cells": comm.allreduce(int(sim.fe.n_cells)),
         "n_active_cells": comm.allreduce(int(sim.fe.active.sum())),
         "n_particles": P.n,
         **{f"n_particles_{t * 1e6:.0f}us": particles_at.get(t) for t in figure_times},
-        "status": sim.status, "steps": sim.n, "end_time_s": sim.t, "wall_time_s": wall,
+        "status": "unstable" if stopped else sim.status, "stopped": stopped,
+        "signal": sim.interrupted_by or None,
+        "steps": sim.n, "end_time_s": sim.t, "wall_time_s": wall,
         "compile_time_s": compiled,
         "energy_error": sim.energy_error(), "ranks": comm.size,
     }
-    write_history_csv(out_dir / "history.csv", sim.history, comm=comm)
     if comm.rank == 0:
         (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
         print(json.dumps(summary, indent=2))
-        print(sim.timers.table(wall))
+        if stopped is None:
+            print(sim.timers.table(wall))
+    if stopped is None and sim.status != "interrupted":
+        save_deformation_png(out_dir / "deformation_final.png", sim.fe, sim.output_particles(),
+                             f"{sim.settings.method}, final, t = {sim.t * 1e6:.1f} us")
     return summary
 
 
 if __name__ == "__main__":
-    main()
+    result = main()
+    sys.exit(cli.exit_status(result["status"], result["signal"] or 0))

@@ -120,8 +120,9 @@ def model_to_mesh(model, comm, rank: int, gdim: int):
     return out[0], out[1], out[2]
 
 
-def create_p1_mesh(comm, cells, x, cell: str = "triangle"):
-    """Collective. An unghosted affine mesh from (global) node coordinates x and cells.
+def create_p1_mesh(comm, cells, x, cell: str = "triangle", ghosted: bool = False):
+    """Collective. An affine mesh from (global) node coordinates x and cells, without ghost
+    cells (``ghosted``: with the cells across shared facets, as DOLFINx 0.5's gmshio makes).
 
     Every rank passes its own share of cells/x (often all on rank 0, empty elsewhere).
     """
@@ -134,10 +135,14 @@ def create_p1_mesh(comm, cells, x, cell: str = "triangle"):
         import basix.ufl
 
         domain = ufl.Mesh(basix.ufl.element("Lagrange", cell, 1, shape=(gdim,)))
+        if ghosted and comm.size > 1:
+            partitioner = dolfinx.mesh.create_cell_partitioner(
+                dolfinx.mesh.GhostMode.shared_facet)
+            return dolfinx.mesh.create_mesh(comm, cells, x, domain, partitioner=partitioner)
         return dolfinx.mesh.create_mesh(comm, cells, x, domain)
     domain = ufl.Mesh(ufl.VectorElement("Lagrange", getattr(ufl, cell), 1, dim=gdim))
-    return dolfinx.mesh.create_mesh(comm, cells, x, domain,
-                                    ghost_mode=dolfinx.mesh.GhostMode.none)
+    mode = dolfinx.mesh.GhostMode.shared_facet if ghosted else dolfinx.mesh.GhostMode.none
+    return dolfinx.mesh.create_mesh(comm, cells, x, domain, ghost_mode=mode)
 
 
 def form(expr):

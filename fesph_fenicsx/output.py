@@ -521,27 +521,77 @@ def save_comparison_png(path: str | os.PathLike,
 
 
 def write_history_csv(path: str | os.PathLike, history: Sequence[Mapping], comm=None) -> None:
-    """Write history rows (e.g. ``Simulation.history``) as CSV.
-
-    Columns are the union of the rows' keys in order of first appearance; a row without a
-    key leaves the cell empty. Floats are written with full precision (``repr``).
+    """Write history rows (e.g. ``Simulation.history``) as CSV, all at once (see
+    :class:`HistoryCSV` for the file and its columns).
 
     Args:
-        path: the CSV file.
-        history: list of dicts.
         comm: if given, only its rank 0 writes (the history is the same on every rank);
             without it the caller must call this on rank 0 only.
     """
-    if comm is not None and comm.rank != 0:
-        return
-    columns: dict[str, None] = {}
-    for row in history:
-        columns.update(dict.fromkeys(row))
-    with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(columns), restval="")
-        writer.writeheader()
-        for row in history:
-            writer.writerow({k: _csv_value(v) for k, v in row.items()})
+    with HistoryCSV(path, comm) as csv_file:
+        csv_file.update(history)
+
+
+class HistoryCSV:
+    """A history CSV written while the run goes: :meth:`update` appends the rows not yet
+    written and flushes them, so the file holds every row up to an interrupt.
+
+    Columns are the union of the rows' keys in order of first appearance; a row without a
+    key leaves the cell empty (a row with a new key rewrites the file with the new column).
+    Floats are written with full precision (``repr``). Only rank 0 of ``comm`` writes (no
+    ``comm``: the caller's rank writes).
+    """
+
+    def __init__(self, path: str | os.PathLike, comm=None):
+        self.path = Path(path)
+        self._active = comm is None or comm.rank == 0
+        self._columns: dict[str, None] = {}
+        self._rows: list[Mapping] = []
+        self._file = None
+
+    def __enter__(self) -> HistoryCSV:
+        return self
+
+    def __exit__(self, *exc) -> bool:
+        self.close()
+        return False
+
+    def update(self, history: Sequence[Mapping]) -> None:
+        """Append the rows of ``history`` past those already written."""
+        if not self._active:
+            return
+        new = list(history[len(self._rows):])
+        columns = dict(self._columns)
+        for row in new:
+            columns.update(dict.fromkeys(row))
+        if self._file is None or list(columns) != list(self._columns):
+            self._columns = columns
+            self._rows += new
+            self._rewrite()
+            return
+        self._rows += new
+        self._append(new)
+
+    def _rewrite(self) -> None:
+        if self._file is not None:
+            self._file.close()
+        self._file = open(self.path, "w", newline="")
+        self._writer = csv.DictWriter(self._file, fieldnames=list(self._columns), restval="")
+        self._writer.writeheader()
+        self._append(self._rows)
+
+    def _append(self, rows) -> None:
+        for row in rows:
+            self._writer.writerow({k: _csv_value(v) for k, v in row.items()})
+        self._file.flush()
+
+    def close(self) -> None:
+        if self._active and self._file is None:
+            self._rewrite()  # (a header-less empty file for a run without rows)
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+            self._active = False
 
 
 def _csv_value(v):

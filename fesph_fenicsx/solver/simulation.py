@@ -15,7 +15,10 @@ Every stage counts its calls and time in :attr:`Simulation.timers`.
 
 from __future__ import annotations
 
+import contextlib
 import math
+import signal
+import threading
 
 import numpy as np
 from mpi4py import MPI
@@ -84,10 +87,39 @@ class Simulation:
         self._dt0 = None
         self._next_history = 0.0
         self._rested = False
+        self._signal = 0  # a signal caught during run() on this rank
+        self.interrupted_by = 0  # the signal that stops the run, the same on every rank
         self._plan = self.plan()
         self._forces()
         self.E0 = model.total_energy()
         self.KE0 = model.kinetic_energy()
+
+    # -- checkpoint and restart -----------------------------------------------------------
+    def checkpoint(self, path) -> None:
+        """Collective. Write the whole state of the run to the file ``path`` (rank 0 writes;
+        :mod:`~fesph_fenicsx.solver.checkpoint`). :meth:`restart` continues it bit for bit."""
+        from . import checkpoint
+
+        checkpoint.write(self, path)
+
+    @classmethod
+    def restart(cls, path, comm, history_measures=None) -> Simulation:
+        """Collective. The run saved by :meth:`checkpoint` in ``path``, on ``comm`` (as many
+        ranks as wrote it), with ``history_measures`` (functions are not saved)."""
+        from . import checkpoint
+
+        return checkpoint.read(path, comm, history_measures)
+
+    def __getstate__(self) -> dict:
+        # (the plan's stages are closures over this object; the user's measures function
+        # is passed to restart again)
+        return {k: v for k, v in self.__dict__.items()
+                if k not in ("_plan", "history_measures")}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self.history_measures = None
+        self._plan = self.plan()
 
     def _all_cells_to_particles(self) -> None:
         """Collective. Method sph: every body becomes particles at t = 0 (one per cell, or a
@@ -188,12 +220,14 @@ class Simulation:
             dt_local = min(dt_fe, dt_p)
             bad = bool(m.errors) or not forces_ok or math.isnan(dt_local) or dt_local <= 0.0
             out = (dt_fe if math.isfinite(dt_fe) else 1e300,
-                   dt_p if math.isfinite(dt_p) else 1e300, -float(bad))
+                   dt_p if math.isfinite(dt_p) else 1e300, -float(bad), -float(self._signal))
             if m.comm.size > 1:
                 out = np.array(out)
                 m.comm.Allreduce(MPI.IN_PLACE, out, op=MPI.MIN)
         if out[2] < 0:
             self._raise_collective(forces_ok)
+        if out[3] < 0:  # a rank caught SIGINT or SIGTERM: this step is the last
+            self.interrupted_by = int(-out[3])
         lim_fe, lim_p = float(out[0]), float(out[1])
         self.dt_limits = {"fe": s.cfl * lim_fe if lim_fe < 1e300 else math.inf,
                           "particles": s.cfl * lim_p if lim_p < 1e300 else math.inf}
@@ -278,12 +312,15 @@ class Simulation:
     @property
     def status(self) -> str:
         """Where the run stands: "running", "end_time" (reached), "rest" (kinetic energy
-        below rest_fraction·KE₀) or "max_steps" (stopped at the step limit, not finished)."""
+        below rest_fraction·KE₀), "max_steps" (stopped at the step limit, not finished) or
+        "interrupted" (by SIGINT or SIGTERM during :meth:`run`: :attr:`interrupted_by`)."""
         s = self.settings
         if self._rested:
             return "rest"
         if not self.t < s.end_time * (1 - 1e-12):
             return "end_time"
+        if self.interrupted_by:
+            return "interrupted"
         return "max_steps" if self.n >= s.max_steps else "running"
 
     @property
@@ -292,25 +329,54 @@ class Simulation:
         stopped at max_steps; see :attr:`status`)."""
         return self.status in ("end_time", "rest")
 
-    def run(self, callback=None, until: float | None = None) -> bool:
+    def run(self, callback=None, until: float | None = None, catch_signals: bool = True
+            ) -> bool:
         """Collective. Step until end_time, rest (KE below rest_fraction·KE₀, looked at every
         20 steps, with the energy error against ``settings.max_energy_error``) or max_steps.
         With ``until`` (s) it also stops at the first step that reaches that time, and a
         later call goes on: a run in pieces takes the same steps as a run in one call.
-        Returns :attr:`finished` (False at max_steps: :attr:`status`)."""
+
+        With ``catch_signals`` (in the main thread), SIGINT and SIGTERM on any rank end the
+        run after the step under way, on every rank at the same step: :attr:`status` is then
+        "interrupted" and the caller can write what it has (a second signal stops at once).
+        Returns :attr:`finished` (False at max_steps or interrupted: :attr:`status`)."""
         if until is not None and math.isnan(until):
             raise ValueError("Simulation.run: 'until' must be a time in s, got NaN")
-        while self.status == "running":
-            if until is not None and self.t >= until:
-                return False
-            self.step()
-            if callback is not None:
-                callback(self)
-            if self.n % 20 == 0:
-                self._check_energy()
-                if self.at_rest():
-                    self._rested = True
+        with self._signals_caught(catch_signals):
+            while self.status == "running":
+                if until is not None and self.t >= until:
+                    return False
+                self.step()
+                if callback is not None:
+                    callback(self)
+                if self.n % 20 == 0 and not self.interrupted_by:
+                    self._check_energy()
+                    if self.at_rest():
+                        self._rested = True
         return self.finished
+
+    @contextlib.contextmanager
+    def _signals_caught(self, enabled: bool):
+        """SIGINT and SIGTERM only mark the run as interrupted while the block runs (signals
+        that were ignored stay ignored; a second signal raises KeyboardInterrupt)."""
+        if not enabled or threading.current_thread() is not threading.main_thread():
+            yield
+            return
+
+        def caught(signum, frame):
+            if self._signal:
+                raise KeyboardInterrupt(f"signal {signum} received twice")
+            self._signal = signum
+
+        previous = {}
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            if signal.getsignal(sig) is not signal.SIG_IGN:
+                previous[sig] = signal.signal(sig, caught)
+        try:
+            yield
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
 
     def _check_energy(self) -> None:
         """Collective. Stop (InstabilityError) when the energy error passes

@@ -22,6 +22,7 @@ import math
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -66,6 +67,7 @@ def demo_env() -> dict[str, str]:
     env.setdefault("OMPI_MCA_rmaps_base_oversubscribe", "1")
     env.setdefault("OMPI_MCA_btl_tcp_if_include", "lo")
     env.setdefault("HWLOC_COMPONENTS", "-linux")
+    env.setdefault("OMPI_MCA_odls_base_sigkill_timeout", "5")
     return env
 
 
@@ -226,6 +228,126 @@ def test_demo_unwritable_out_fails_fast(tmp_path):
     assert "not writable" in proc.stderr
     assert elapsed < FAIL_FAST_S
     assert not out.exists()
+
+
+def interrupt_demo(prefix: list[str], out: Path, signum: int) -> tuple[int, int, str]:
+    """Start the coupled Taylor demo for 1 ms (no rest stop, a ParaView frame every 2.5 µs),
+    send ``signum`` once its history has 10 rows (25 µs simulated, well inside the run)
+    and wait. Returns the exit code, the history rows seen before the signal and stderr."""
+    proc = subprocess.Popen([*prefix, str(DEMO), "--end-time", "1e-3", "--no-rest-stop",
+                             "--paraview", "400", "--quiet", "--out", str(out)], cwd=ROOT,
+                            env=demo_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    history, rows = out / "history.csv", 0
+    deadline = time.monotonic() + 300
+    while rows < 11 and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.1)
+        rows = len(history.read_text().splitlines()) if history.exists() else 0
+    assert proc.poll() is None, "the demo ended before the signal: " + proc.communicate()[1]
+    proc.send_signal(signum)
+    _, err = proc.communicate(timeout=120)
+    return proc.returncode, rows - 1, err
+
+
+def check_interrupted(out: Path, rows_before: int) -> None:
+    """summary.json says interrupted; history.csv has the rows up to the signal and a few
+    more (the steps to the end of the step under way); every ParaView frame reads back."""
+    import h5py
+
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "interrupted" and summary["signal"] in (2, 15), summary
+    with open(out / "history.csv", newline="") as f:
+        times = [float(r["time"]) for r in csv.DictReader(f)]
+    assert len(times) >= rows_before and times[-1] <= summary["end_time_s"] < 1e-3
+    assert summary["end_time_s"] >= times[rows_before - 1]
+    with h5py.File(out / "fe.h5", "r") as h5:  # (unreadable when killed mid-write)
+        frames = list(h5["Mesh"])
+        assert len(frames) >= 10
+        for name in frames:
+            x = h5["Mesh"][name]["geometry"][()]
+            assert np.isfinite(x).all() and x.shape[0] > 0
+    with h5py.File(out / "particles.h5", "r") as h5:
+        assert len(h5) >= 1
+        for step in h5.values():
+            assert np.isfinite(step["geometry"][()]).all()
+
+
+@serial_only
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_demo_interrupted(tmp_path, signum):
+    """SIGINT or SIGTERM mid-run: the demo finishes the step, closes its files, writes the
+    summary with status "interrupted" and exits with 128 + the signal."""
+    code, rows, err = interrupt_demo([sys.executable], tmp_path, signum)
+    assert code == 128 + signum, err
+    check_interrupted(tmp_path, rows)
+
+
+@serial_only
+@pytest.mark.skipif(MPIRUN is None, reason="mpirun not found")
+def test_demo_interrupted_under_mpirun(tmp_path):
+    """SIGINT to mpirun -n 2 (Open MPI sends the ranks SIGCONT, then SIGTERM and SIGKILL
+    odls_base_sigkill_timeout s apart: scripts/env.sh sets 5): every rank stops at the same
+    step, the files are whole and mpirun exits non-zero."""
+    code, rows, err = interrupt_demo([MPIRUN, "-n", "2", sys.executable, "-m", "mpi4py"],
+                                     tmp_path, signal.SIGINT)
+    assert code != 0, err
+    check_interrupted(tmp_path, rows)
+
+
+RESTART_SAME = ("L_mm", "D_mm", "W_mm", "n_cells", "n_active_cells", "n_particles",
+                "status", "steps", "end_time_s", "energy_error")
+
+
+@serial_only
+def test_demo_restarted_from_a_checkpoint(tmp_path):
+    """The coupled Taylor demo with --checkpoint-every 20e-6 to rest, then again with
+    --restart from its first checkpoint (at 20 µs): the same summary (L, D, W, counts,
+    steps, end time, energy error) and the same history.csv, to the bit."""
+    first, second = tmp_path / "first", tmp_path / "restarted"
+    proc = run_demo([sys.executable], first, "--end-time", "150e-6", "--paraview", "0",
+                    "--checkpoint-every", "20e-6")
+    assert proc.returncode == 0, proc.stderr
+    saved = sorted((first / "checkpoints").glob("*.pkl"))
+    assert len(saved) >= 2, saved
+    proc = run_demo([sys.executable], second, "--paraview", "0", "--restart", str(saved[0]))
+    assert proc.returncode == 0, proc.stderr
+    a, b = (json.loads((d / "summary.json").read_text()) for d in (first, second))
+    assert a["status"] == "rest" and a["end_time_s"] > 20e-6
+    assert {k: b[k] for k in RESTART_SAME} == {k: a[k] for k in RESTART_SAME}
+    assert (second / "history.csv").read_text() == (first / "history.csv").read_text()
+
+
+STRESS = {"sph_1000": ("sph", 1000.0), "coupled_2000": ("coupled", 2000.0)}
+ENERGY_GUARD = 0.15  # Settings.max_energy_error's default
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", sorted(STRESS))
+def test_demo_far_past_the_paper_speed(tmp_path, case):
+    """Pure SPH at 1 000 m/s and coupled at 2 000 m/s (4.5 and 9 times the paper's speed):
+    either a physical result (the bar shorter than it was, the energy error under the
+    guard) or a stop that says why — never "finished" past the guard, never exit 0 with
+    garbage (it was exit 0 with a 62 % energy error and a bar 37 mm long)."""
+    method, v = STRESS[case]
+    args = ["--method", method, "--velocity", repr(v), "--end-time", "150e-6", "--quiet"]
+    if COMM.size == 1:
+        proc = subprocess.run([sys.executable, str(DEMO), *args, "--paraview", "0", "--out",
+                               str(tmp_path)], cwd=ROOT, env=demo_env(), capture_output=True,
+                              text=True, timeout=600)
+        summary = json.loads((tmp_path / "summary.json").read_text())
+        code = proc.returncode
+    else:
+        out = Path(COMM.bcast(str(tmp_path), root=0)) / "out"
+        summary = load_demo("demo_taylor_impact").main([*args, "--paraview", "0", "--out",
+                                                        str(out)])
+        code = None
+    if summary["status"] == "unstable":
+        assert "run stopped at t = " in summary["stopped"], summary
+        assert code in (None, 2)
+    else:
+        assert summary["status"] in ("rest", "end_time"), summary
+        assert summary["energy_error"] < ENERGY_GUARD and summary["L_mm"] < L0_MM, summary
+        assert code in (None, 0)
 
 
 @pytest.mark.skipif(COMM.size == 1, reason="the serial suite runs the demo as subprocesses")

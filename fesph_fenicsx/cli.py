@@ -1,0 +1,73 @@
+"""Command-line helpers shared by the demos: checked numbers with units, negative numbers
+that parse, and the exit status of a run.
+
+argparse reads ``--end-time -1e-6`` as two options ("expected one argument"), so
+:func:`parse` joins an option and a negative number that follows it (``--end-time=-1e-6``)
+before parsing; the option's type then says what is wrong with the value.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import re
+import signal
+import sys
+
+#: Simulated times above this are refused by :func:`end_time`: impact runs last µs to ms,
+#: so a larger value is a time meant in µs (``--end-time 150``).
+MAX_END_TIME = 1.0e-2  # s
+
+_NEGATIVE = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$")
+
+
+def parse(parser: argparse.ArgumentParser, argv=None) -> argparse.Namespace:
+    """``parser.parse_args(argv)`` with negative numbers accepted as option values."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    joined = []
+    for arg in argv:
+        if (joined and joined[-1].startswith("--") and "=" not in joined[-1]
+                and _NEGATIVE.match(arg)):
+            joined[-1] = f"{joined[-1]}={arg}"
+        else:
+            joined.append(arg)
+    return parser.parse_args(joined)
+
+
+def positive(unit: str, integer: bool = False):
+    """An argparse type: a finite number > 0 (an integer ≥ 1 with ``integer``), ``unit``
+    named in the error."""
+
+    def convert(text: str):
+        try:
+            value = int(text) if integer else float(text)
+        except ValueError:
+            kind = "an integer" if integer else "a number"
+            raise argparse.ArgumentTypeError(f"expected {kind} ({unit}), got {text!r}")
+        if not (value > 0 and math.isfinite(value)):
+            raise argparse.ArgumentTypeError(f"must be > 0 ({unit}), got {text}")
+        return value
+
+    convert.__name__ = "positive integer" if integer else "positive number"
+    return convert
+
+
+def end_time(text: str) -> float:
+    """An argparse type: a simulated end time in s, > 0 and at most :data:`MAX_END_TIME`."""
+    value = positive("s")(text)
+    if value > MAX_END_TIME:
+        raise argparse.ArgumentTypeError(
+            f"{text} s is longer than any impact run ({MAX_END_TIME:g} s at most here); "
+            f"times are in s: {text} µs is {value * 1e-6:g}")
+    return value
+
+
+def exit_status(status: str, signum: int = 0) -> int:
+    """The process exit code of a run that ended with ``status`` (Simulation.status, or
+    "unstable"): 0 when it reached its end, 128 + the signal when interrupted (the shell's
+    convention), 2 when stopped unstable, 3 at max_steps."""
+    if status in ("end_time", "rest"):
+        return 0
+    if status == "interrupted":
+        return 128 + (signum or signal.SIGINT)
+    return {"unstable": 2, "max_steps": 3}.get(status, 1)
