@@ -40,8 +40,9 @@ def _is_foreign(obj) -> bool:
 
 def _foreign(root) -> list[tuple[str, object]]:
     """(path, object) of every DOLFINx object, wrapper of one (:mod:`.._dolfinx`) and array
-    viewing one, reachable from ``root`` through attributes, dicts, lists, tuples and bound
-    methods, each once, in a fixed order. The Scene is one such object (rebuilt whole)."""
+    viewing memory that is not NumPy's or Numba's, reachable from ``root`` through
+    attributes, dicts, lists, tuples and bound methods, each once, in a fixed order. The
+    Scene is one such object (rebuilt whole)."""
     found, seen = [], set()
     stack = [(root, "")]
     while stack:
@@ -56,8 +57,10 @@ def _foreign(root) -> list[tuple[str, object]]:
             base = obj
             while isinstance(base, np.ndarray) and base.base is not None:
                 base = base.base
-            if not isinstance(base, np.ndarray) and (_is_foreign(base) or type(
-                    base).__name__ == "PyCapsule"):
+            # A view of memory owned elsewhere: DOLFINx's (a PyCapsule in 0.5, a memoryview
+            # in 0.9), not Numba's (the arrays its kernels return).
+            if not isinstance(base, np.ndarray) and not type(base).__module__.startswith(
+                    ("numba", "_nrt_python")):
                 found.append((path, obj))
         elif isinstance(obj, dict):
             stack += [(v, f"{path}[{k!r}]") for k, v in reversed(list(obj.items()))]
