@@ -157,6 +157,7 @@ def main(argv=None) -> dict:
     if args.paraview < 0:
         p.error(f"argument --paraview: must be >= 0, got {args.paraview}")
     comm = MPI.COMM_WORLD
+    cli.quiet_console(comm)
     case = CASES[args.case]
     out_dir = check_writable(comm, args.out or Path(f"out_rod_{args.case}"))
     times = tuple(sorted(args.times or case["figure_times"]))

@@ -36,6 +36,7 @@ def main(argv=None) -> dict:
     p.add_argument("--out", type=Path, default=out, help="output folder")
     args = cli.parse(p, argv)
     comm = MPI.COMM_WORLD
+    cli.quiet_console(comm)
     out_dir = check_writable(comm, args.out)  # fails now, not after the runs
 
     panels, table = [], {}

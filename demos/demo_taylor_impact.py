@@ -94,6 +94,7 @@ def main(argv=None) -> dict:
     if args.paraview < 0:
         p.error(f"argument --paraview: must be >= 0, got {args.paraview}")
     comm = MPI.COMM_WORLD
+    cli.quiet_console(comm)
 
     # Pure SPH uses the paper's lattice (63 × 10 = 630 particles at resolution 1); one
     # particle per triangle centroid is an irregular set that is less stable (README).

@@ -16,8 +16,10 @@ def main(argv=None) -> int:
     if args.command == "warm-up":
         from mpi4py import MPI
 
+        from .cli import quiet_console
         from .warmup import warm_up
 
+        quiet_console(MPI.COMM_WORLD, notice=False)
         warm_up(MPI.COMM_WORLD, quiet=args.quiet)
     return 0
 

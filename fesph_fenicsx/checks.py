@@ -260,13 +260,14 @@ SIZE_RANGE = (1.0e-5, 10.0)  # m: a body's extent (smaller: µm; larger: a mesh 
 MIN_CELLS = 8  # fewer cells in a body: a cell size meant in other units
 
 
-def warn_implausible(comm, bodies, names, extents, cell_counts) -> None:
+def warn_implausible(comm, bodies, names, extents, cell_counts, speeds) -> None:
     """Collective (rank 0 warns). One PlausibilityWarning per field or body outside the
     ranges above.
 
     Args:
         bodies: tag -> Body. names: tag -> name. extents: tag -> the largest side of the
-            body's bounding box, m. cell_counts: tag -> number of cells.
+            body's bounding box, m. cell_counts: tag -> number of cells. speeds: tag -> the
+            largest initial speed at its nodes, m/s.
     """
     seen = set()
     for tag, b in bodies.items():
@@ -281,9 +282,10 @@ def warn_implausible(comm, bodies, names, extents, cell_counts) -> None:
                     warn_rank0(comm, f"Material {m.name!r}: field {field!r} = {v:g} {unit} is "
                                      f"{span}, unlike the solids of impact problems (fields "
                                      f"are SI; {hint})")
-        speed = math.hypot(*b.velocity)
+        speed = speeds[tag]
         if 0.0 < speed < SPEED_RANGE[0] or speed > SPEED_RANGE[1]:
-            warn_rank0(comm, f"Body {name!r}: field 'velocity' {b.velocity} m/s has speed "
+            given = "gives speeds up to" if callable(b.velocity) else f"{b.velocity} m/s has"
+            warn_rank0(comm, f"Body {name!r}: field 'velocity' {given} speed "
                              f"{speed:g} m/s, outside {SPEED_RANGE[0]:g}–{SPEED_RANGE[1]:g} m/s "
                              "(velocities are m/s; a speed in km/s is 1000 times smaller)")
         size = extents[tag]

@@ -1,5 +1,5 @@
-"""Command-line helpers shared by the demos: checked numbers with units, negative numbers
-that parse, and the exit status of a run.
+"""Command-line helpers shared by the demos: a quiet console, checked numbers with units,
+negative numbers that parse, and the exit status of a run.
 
 argparse reads ``--end-time -1e-6`` as two options ("expected one argument"), so
 :func:`parse` joins an option and a negative number that follows it (``--end-time=-1e-6``)
@@ -9,6 +9,7 @@ before parsing; the option's type then says what is wrong with the value.
 from __future__ import annotations
 
 import argparse
+import logging
 import math
 import re
 import signal
@@ -19,6 +20,29 @@ import sys
 MAX_END_TIME = 1.0e-2  # s
 
 _NEGATIVE = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$")
+
+
+def quiet_console(comm, notice: bool = True) -> None:
+    """Keep the console to the run's own output: FFCx, UFL and DOLFINx log warnings only,
+    and the INFO lines of the C compiler runs (FFCx 0.5 compiles forms through cffi and
+    distutils, which set the root logger to INFO: "INFO:root:running build_ext", some 40
+    lines; FEniCS/ffcx#553) are dropped. With ``notice``, rank 0 says so when the kernels
+    are not compiled yet (the first run after a change, without set-up's warm-up)."""
+    for name in ("ffcx", "UFL", "ufl", "dolfinx"):
+        logging.getLogger(name).setLevel(logging.WARNING)
+    root = logging.getLogger()
+    if _drop_build_info not in root.filters:
+        root.addFilter(_drop_build_info)
+    from .warmup import is_current
+
+    if notice and comm.rank == 0 and not is_current():
+        print("fesph_fenicsx: compiling kernels, once (about 2 min; set-up does it ahead: "
+              "python -m fesph_fenicsx warm-up)", file=sys.stderr, flush=True)
+
+
+def _drop_build_info(record: logging.LogRecord) -> bool:
+    return record.levelno >= logging.WARNING or not any(
+        part in record.pathname for part in ("distutils", "setuptools", "cffi"))
 
 
 def parse(parser: argparse.ArgumentParser, argv=None) -> argparse.Namespace:

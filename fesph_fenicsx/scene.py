@@ -32,17 +32,33 @@ BC_KINDS = {
 
 @dataclass(frozen=True)
 class Body:
-    """A body: a material and an initial velocity (m/s)."""
+    """A body: a material and an initial velocity, m/s: two numbers, or a function of the
+    positions ``velocity(x)`` (x: (n, 2) m) that returns (n, 2) velocities (a spinning or
+    converging body), evaluated at the nodes (and at lattice particles)."""
 
     material: Material
-    velocity: tuple[float, float] = (0.0, 0.0)  # m/s
+    velocity: tuple[float, float] | object = (0.0, 0.0)  # m/s
 
     def __post_init__(self) -> None:
         if not isinstance(self.material, Material):
             raise ValueError(f"Body: field 'material' must be a Material, got {self.material!r}")
+        if callable(self.velocity):
+            return
         if len(self.velocity) != 2 or not all(math.isfinite(c) for c in self.velocity):
-            raise ValueError(f"Body: field 'velocity' must be two finite numbers (m/s), "
-                             f"got {self.velocity!r}")
+            raise ValueError(f"Body: field 'velocity' must be two finite numbers (m/s) or a "
+                             f"function of the positions, got {self.velocity!r}")
+
+    def velocity_at(self, x) -> np.ndarray:
+        """The initial velocity (n, 2) m/s at the points x (n, 2) m."""
+        x = np.asarray(x, dtype=np.float64)
+        if not callable(self.velocity):
+            return np.repeat(np.asarray(self.velocity, dtype=np.float64)[None], len(x), axis=0)
+        v = np.asarray(self.velocity(x.copy()), dtype=np.float64)
+        if v.shape != (len(x), 2) or not np.isfinite(v).all():
+            raise ValueError(f"field 'velocity': the function must return finite (n, 2) "
+                             f"velocities for (n, 2) positions, got shape {v.shape}"
+                             + ("" if v.shape != (len(x), 2) else " with non-finite values"))
+        return v
 
 
 @dataclass(frozen=True)
@@ -164,11 +180,22 @@ class Scene:
             raise ValueError(f"Scene: degenerate (zero-area) cell: {msgs[0]}")
         x2 = np.ascontiguousarray(x[:, :2])
         body = tagged[:geo.shape[0]]
+        self._check_velocities(x2, geo, body)
         checks.check_folded_cells(self.msh, x2)
         checks.check_overlapping_bodies(comm, x2, geo, body, {t: self.body_names.get(t, t)
                                                               for t in self.bodies})
         self._check_walls(x2, geo, body)
         self._warn(x2, geo, body, cell_counts)
+
+    def _check_velocities(self, x, geo, body) -> None:
+        """Collective. A velocity function must give finite (n, 2) values at the nodes."""
+        problem = None
+        for tag, b in self.bodies.items():
+            try:
+                b.velocity_at(x[np.unique(geo[body == tag])])
+            except Exception as err:  # (the user's function may raise anything)
+                problem = problem or f"body {self.body_names.get(tag, tag)!r}: {err}"
+        checks.raise_collective(self.comm, problem)
 
     def _warn(self, x, geo, body, cell_counts) -> None:
         """Collective. Warnings (rank 0) for a body in several pieces and for values far
@@ -181,8 +208,11 @@ class Scene:
                     "(nodes duplicated along a line?): a body has no contact with itself, so "
                     "its pieces pass through each other; merge the nodes (gmsh: Coherence) "
                     "or make each piece a body of its own")
-        extents = checks.body_extents(self.comm, x, geo, body, sorted(self.bodies))
-        checks.warn_implausible(self.comm, self.bodies, names, extents, cell_counts)
+        tags = sorted(self.bodies)
+        extents = checks.body_extents(self.comm, x, geo, body, tags)
+        speeds = {t: self.comm.allreduce(float(np.hypot(*self.bodies[t].velocity_at(
+            x[np.unique(geo[body == t])]).T).max(initial=0.0)), op=MPI.MAX) for t in tags}
+        checks.warn_implausible(self.comm, self.bodies, names, extents, cell_counts, speeds)
 
     def _check_walls(self, x, geo, tagged) -> None:
         """Collective. No rigid wall may cut a body (nodes more than a tolerance on both of

@@ -64,15 +64,20 @@ def _scene(comm, mode: str, material, two_bodies: bool):
     return Scene.from_dolfinx(msh, cell_tags, facet_tags, bodies, boundaries, mode, walls)
 
 
+def is_current() -> bool:
+    """Whether a warm-up has compiled the kernels of the package's present sources."""
+    try:
+        return _STAMP.read_text() == jit.sources_hash()
+    except OSError:
+        return False
+
+
 def warm_up(comm, quiet: bool = False) -> float:
     """Collective. Run the warm-up scenes (module docstring); returns the seconds spent
     compiling. Nothing to do (0) when the stamp says the cache is current."""
+    if is_current():
+        return 0.0
     digest = jit.sources_hash()
-    try:
-        if _STAMP.read_text() == digest:
-            return 0.0
-    except OSError:
-        pass
     from .materials import TAYLOR_STEEL
     from .solver import Settings, Simulation
 

@@ -228,11 +228,11 @@ def lattice_particle_data(fe, body: int, counts: tuple[int, int],
     k = pts.shape[0]
     mat = comm.allreduce(int(fe.material_index[sel][0]) if sel.any() else -1, op=MPI.MAX)
     rho0 = comm.allreduce(float(fe.par.rho0[sel][0]) if sel.any() else 0.0, op=MPI.MAX)
-    v0 = np.asarray(fe.scene.bodies[fe.body_tags[body]].velocity, dtype=float)
+    v0 = fe.scene.bodies[fe.body_tags[body]].velocity_at(pts)
     vol = dx * dy * (2.0 * math.pi * pts[:, 0] if fe.scene.mode == "axisymmetric" else 1.0)
     h0 = np.full(k, h_factor * math.sqrt(dx * dy))
     return {"m": rho0 * vol, "rho": np.full(k, rho0), "rho0": np.full(k, rho0), "x": pts,
-            "v": np.repeat(v0[None], k, axis=0), "h": h0.copy(), "h0": h0, "mat": mat,
+            "v": v0, "h": h0.copy(), "h0": h0, "mat": mat,
             "body": body}
 
 

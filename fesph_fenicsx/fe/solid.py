@@ -99,7 +99,8 @@ class FESolid:
 
         self.v = np.zeros_like(self.x)
         for k, tag in enumerate(self.body_tags):
-            self.v[self.cells[self.body == k].ravel()] = scene.bodies[tag].velocity
+            nodes = np.unique(self.cells[self.body == k])
+            self.v[nodes] = scene.bodies[tag].velocity_at(self.x[nodes])
         self._nodal_fn = dolfinx.fem.Function(self.V)  # scratch for nodal sums
         self._ones = np.ones((self.n_cells, 3))  # (the shares that count cells)
         self.mass = np.zeros(self.n_nodes)

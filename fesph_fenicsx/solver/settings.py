@@ -39,6 +39,9 @@ class Settings:
             fraction (looked at every 20 steps), as LS-DYNA's ENDENG does; None: never.
             Default 0.15: above every demo's largest (0.096, the pure-SPH half-space) and
             below what the runs that go wrong reach (benchmarks/MEASUREMENTS.md).
+        dt: a fixed time step, s (None: the CFL step of every step). A fixed step above
+            the stable one (Courant number 1) at any step stops the run with a ValueError
+            naming both, the time and the step.
         sph: options of the SPH rate evaluation (kernel, viscosity, momentum form).
         h_factor: h₀ / (cell or lattice size), ALGORITHM.md §3.2 [choice] 1.2–1.5.
         lattice: method "sph" only: body index -> (n_x, n_y) particle counts on a regular
@@ -69,6 +72,7 @@ class Settings:
     max_steps: int = 10_000_000
     dt_min_fraction: float = 1e-3
     max_energy_error: float | None = 0.15
+    dt: float | None = None  # s
     sph: SPHOptions = dataclasses.field(default_factory=SPHOptions)
     h_factor: float = H_FACTOR
     lattice: dict | None = None
@@ -104,6 +108,9 @@ class Settings:
                 self.max_energy_error > 0 and math.isfinite(self.max_energy_error)):
             raise ValueError("Settings: field 'max_energy_error' must be > 0 and finite, or "
                              f"None, got {self.max_energy_error!r}")
+        if self.dt is not None and not (self.dt > 0 and math.isfinite(self.dt)):
+            raise ValueError(f"Settings: field 'dt' must be > 0 s and finite, or None, got "
+                             f"{self.dt!r}")
         if self.max_steps < 1:
             raise ValueError(f"Settings: field 'max_steps' must be >= 1, got {self.max_steps!r}")
         if not (self.h_factor > 0 and math.isfinite(self.h_factor)):
@@ -119,7 +126,7 @@ class Settings:
         """Numbers are real numbers (not strings or bools), counts integers, switches bools:
         a TypeError naming the field, before any comparison can fail without one."""
         reals = ("end_time", "cfl", "Cq", "Cl", "dt_min_fraction", "h_factor")
-        optional = ("rest_fraction", "history_interval", "max_energy_error")
+        optional = ("rest_fraction", "history_interval", "max_energy_error", "dt")
         for name in reals + optional:
             value = getattr(self, name)
             if value is None and name in optional:

@@ -232,6 +232,14 @@ class Simulation:
         self.dt_limits = {"fe": s.cfl * lim_fe if lim_fe < 1e300 else math.inf,
                           "particles": s.cfl * lim_p if lim_p < 1e300 else math.inf}
         dt = s.cfl * min(lim_fe, lim_p)
+        if s.dt is not None:  # a fixed step, checked against the stable one
+            if s.dt > min(lim_fe, lim_p):
+                raise ValueError(
+                    f"Settings: field 'dt' = {s.dt:.6g} s is above the stable time step "
+                    f"{min(lim_fe, lim_p):.6g} s (Courant number 1, of the "
+                    f"{'cells' if lim_fe <= lim_p else 'particles'}) at t = {self.t:.6e} s, "
+                    f"step {self.n}: the run would go unstable")
+            dt = s.dt
         if self._dt0 is None:
             self._dt0 = dt
         elif dt < s.dt_min_fraction * self._dt0:

@@ -294,6 +294,20 @@ def test_demo_interrupted_under_mpirun(tmp_path):
     check_interrupted(tmp_path, rows)
 
 
+@serial_only
+def test_demo_console_is_quiet_with_a_cold_form_cache(tmp_path):
+    """With FFCx's cache empty (XDG_CACHE_HOME in tmp), the demo compiles its forms and
+    prints none of the ~40 "INFO:root: running build_ext / gcc ..." lines FFCx 0.5's
+    compiler runs used to print; the stderr it has is the run's own."""
+    env = {**demo_env(), "XDG_CACHE_HOME": str(tmp_path / "cache")}
+    proc = subprocess.run([sys.executable, str(DEMO), *SHORT, "--paraview", "0", "--out",
+                           str(tmp_path / "out")], cwd=ROOT, env=env, capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    assert (tmp_path / "cache" / "fenics").is_dir()  # the forms were compiled afresh
+    assert "INFO" not in proc.stderr and "INFO" not in proc.stdout, proc.stderr[:2000]
+
+
 RESTART_SAME = ("L_mm", "D_mm", "W_mm", "n_cells", "n_active_cells", "n_particles",
                 "status", "steps", "end_time_s", "energy_error")
 
