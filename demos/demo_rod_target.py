@@ -80,6 +80,9 @@ def run_one(comm, case: str, method: str, cell_size: float, figure_times, out_di
         writer = ParaViewWriter(comm, out_dir / f"paraview_{method}", sim.fe,
                                 sim.output_particles())
     pv = {"next": 0.0, "dt": end_time / n_paraview if n_paraview else None}
+    if writer is not None:  # the first frame: the state at t = 0
+        writer.write(0.0)
+        pv["next"] = pv["dt"]
     history = HistoryCSV(out_dir / f"history_{method}.csv", comm)  # written as the run goes
 
     def outputs(sim: Simulation) -> None:
@@ -87,7 +90,8 @@ def run_one(comm, case: str, method: str, cell_size: float, figure_times, out_di
         if writer is not None and sim.t >= pv["next"] * (1 - 1e-9):
             writer.particles = sim.output_particles()
             writer.write(sim.t)
-            pv["next"] += pv["dt"]
+            while pv["next"] <= sim.t * (1 + 1e-9):
+                pv["next"] += pv["dt"]
         while pending and sim.t >= pending[0] * (1 - 1e-9):
             t_fig = pending.pop(0)
             label = f"{method}, t = {sim.t * 1e6:.1f} us"
@@ -108,6 +112,9 @@ def run_one(comm, case: str, method: str, cell_size: float, figure_times, out_di
     compiled = comm.allreduce(compile_seconds() - c0, op=MPI.MAX)
     wall = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX) - compiled
     if writer is not None:
+        if stopped is None and sim.t > writer.times[-1]:  # the last frame: the end
+            writer.particles = sim.output_particles()
+            writer.write(sim.t)
         writer.close()
     history.update(sim.history)
     history.close()

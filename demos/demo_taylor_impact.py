@@ -81,7 +81,11 @@ def main(argv=None) -> dict:
     p.add_argument("--no-rest-stop", action="store_true",
                    help="run to --end-time even when the bar is at rest")
     p.add_argument("--paraview", type=int, default=n_paraview,
-                   help="number of ParaView outputs over --end-time (0: none)")
+                   help="ParaView frames over --end-time (0: none), at equal intervals of "
+                   "simulated time, plus t = 0 and the end of the run wherever it ends")
+    p.add_argument("--paraview-every", type=cli.end_time, metavar="DT",
+                   help="s of simulated time between ParaView frames (instead of "
+                   "--paraview's count)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--particles-per-cell", action="store_true",
                    help="method sph: one particle per cell instead of the 10 x 63 lattice")
@@ -113,10 +117,12 @@ def main(argv=None) -> dict:
         sim = Simulation(scene, settings, history_measures=taylor_history)
     end = sim.settings.end_time
     writer = (ParaViewWriter(comm, out_dir, sim.fe, sim.output_particles())
-              if args.paraview else None)
+              if args.paraview or args.paraview_every else None)
+    if writer is not None:
+        writer.write(sim.t)  # the first frame: the state at the start
     history = HistoryCSV(out_dir / "history.csv", comm)  # written as the run goes
-    pv_dt = end / max(args.paraview, 1)
-    pending = {"pv": sim.t, "figs": [t for t in figure_times if sim.t < t < end],
+    pv_dt = args.paraview_every or end / max(args.paraview, 1)
+    pending = {"pv": sim.t + pv_dt, "figs": [t for t in figure_times if sim.t < t < end],
                "checkpoint": sim.t + (args.checkpoint_every or float("inf"))}
     particles_at = {}  # figure time -> particle count (the paper reports counts at its times)
 
@@ -128,7 +134,8 @@ def main(argv=None) -> dict:
         if writer is not None and sim.t >= pending["pv"]:
             writer.particles = sim.output_particles()
             writer.write(sim.t)
-            pending["pv"] += pv_dt
+            while pending["pv"] <= sim.t:
+                pending["pv"] += pv_dt
         if pending["figs"] and sim.t >= pending["figs"][0]:
             t_fig = pending["figs"].pop(0)
             save_deformation_png(out_dir / f"deformation_{t_fig * 1e6:.0f}us.png", sim.fe,
@@ -152,7 +159,8 @@ def main(argv=None) -> dict:
     # What an interrupt must not lose comes first: the ParaView files, the history, the
     # summary (mpirun kills its ranks soon after it forwards a SIGINT or SIGTERM).
     if writer is not None:
-        if stopped is None and (not writer.times or sim.t > writer.times[-1]):
+        if stopped is None and sim.t > writer.times[-1]:  # the last frame: the end
+            writer.particles = sim.output_particles()
             writer.write(sim.t)
         writer.close()
     history.update(sim.history)
@@ -176,6 +184,7 @@ def main(argv=None) -> dict:
         "status": "unstable" if stopped else sim.status, "stopped": stopped,
         "signal": sim.interrupted_by or None,
         "steps": sim.n, "end_time_s": sim.t, "wall_time_s": wall,
+        "paraview_frames": len(writer.times) if writer is not None else 0,
         "compile_time_s": compiled,
         "energy_error": sim.energy_error(), "ranks": comm.size,
     }

@@ -2,16 +2,20 @@
 
 What ParaView gets from :class:`ParaViewWriter` in ``out_dir``:
 
-- ``fe.xdmf`` + ``fe.h5``: the FE mesh as it moves. DOLFINx's ``XDMFFile`` writes the heavy
-  data (the mesh once per output time, so the geometry moves, and one DG0 function per field);
-  after every write rank 0 rewrites the light XML into one ``Temporal`` collection named
-  ``fe`` of ``Uniform`` grids, each with its own geometry and all cell fields
-  (:data:`FE_FIELDS`). Threshold on ``active`` (1 = in the FE system and not failed) to hide
-  eroded or converted cells.
+- ``fe.xdmf`` + ``frames/fe_NNNNNN.h5``: the FE mesh as it moves. Per frame, DOLFINx's
+  ``XDMFFile`` writes the heavy data of the mesh (it moves) and the fields into a file of
+  its own, and rank 0 appends the frame's grid to ``fe.xdmf``: one ``Temporal`` collection
+  named ``fe`` of ``Uniform`` grids, each with its own geometry and every field of
+  :data:`FE_FIELDS` — node velocity and displacement (P1), the others per cell. Threshold on
+  ``active`` (1 = in the FE system and not failed) to hide eroded or converted cells.
 - ``particles.xdmf`` + ``particles.h5`` (only if there are particles): the SPH particles of all
   ranks, gathered to rank 0 and written with h5py as a ``Temporal`` collection of ``Polyvertex``
-  grids with the same fields plus ``h`` and ``id`` (:data:`PARTICLE_FIELDS`). A time at which
-  there are no particles anywhere gets no grid.
+  grids with the fields of :data:`PARTICLE_FIELDS`. A time at which there are no particles
+  anywhere gets no grid.
+
+Both XDMF files grow by appending (the cost of a frame does not grow with the frames
+before it) and are whole after every frame, so a run that stops anywhere leaves a series
+that reads back: in ParaView, or in Python with :func:`read_series`.
 
 Figures (matplotlib, drawn on rank 0 into Agg figures without touching pyplot's backend)
 follow the paper's Figs. 5–11: FE cells as filled triangles with thin edges, particles as
@@ -38,9 +42,11 @@ from . import _dolfinx
 
 Array = npt.NDArray[np.float64]
 
-#: FE cell fields written to ``fe.xdmf``: name -> description (unit).
+#: FE fields written to ``fe.xdmf``: name -> description (unit); :data:`NODE_FIELDS` are
+#: P1 (per node), the others per cell.
 FE_FIELDS = {
-    "velocity": "mean of the cell's node velocities, m/s (padded to 3 components)",
+    "velocity": "node velocity, m/s (3 components in the file, the third 0)",
+    "displacement": "node displacement from the mesh as the scene was made, m (3 components)",
     "pressure": "pressure p without artificial viscosity, Pa",
     "von_mises": "von Mises stress sqrt(3/2 s:s) of the deviatoric stress s, Pa",
     "plastic_strain": "equivalent plastic strain, 1",
@@ -48,8 +54,12 @@ FE_FIELDS = {
     "body": "body index (0 = projectile, 1+ = target)",
     "active": "1 if the cell is in the FE system and not failed, else 0",
 }
+#: The FE fields per node.
+NODE_FIELDS = ("velocity", "displacement")
 #: Particle fields written to ``particles.xdmf``: the FE fields plus h and id.
-PARTICLE_FIELDS = {**FE_FIELDS, "active": "always 1 (a particle is active)",
+PARTICLE_FIELDS = {**{k: v for k, v in FE_FIELDS.items() if k != "displacement"},
+                   "velocity": "particle velocity, m/s (3 components in the file, the third 0)",
+                   "active": "always 1 (a particle is active)",
                    "h": "smoothing length, m",
                    "id": "ParticleSet.id (stable over the run, unique within a rank's set)",
                    "rank": "MPI rank that holds the particle"}
@@ -69,7 +79,7 @@ LENGTH_SCALE = 1.0e3  # mm per m
 
 _FE_NAME = "fe"
 _PARTICLE_NAME = "particles"
-_XPATH_MESH = "/Xdmf/Domain/Grid[@Name='{}']"
+_FRAMES = "frames"  # the folder of the FE frames' heavy data
 
 
 # --------------------------------------------------------------------------------------------
@@ -83,14 +93,13 @@ def von_mises(sdev: Array) -> Array:
 
 
 def cell_fields(fe) -> dict[str, np.ndarray]:
-    """The :data:`FE_FIELDS` of the local (owned) cells of an FESolid.
+    """The cell fields of :data:`FE_FIELDS` of the local (owned) cells of an FESolid.
 
     Returns:
-        name -> (n_cells,) array, velocity (n_cells, 2).
+        name -> (n_cells,) array.
     """
     st = fe.state
     return {
-        "velocity": fe.v[fe.cells].mean(axis=1),
         "pressure": st.p,
         "von_mises": von_mises(st.sdev),
         "plastic_strain": st.eps_p,
@@ -172,14 +181,6 @@ def check_writable(comm, out_dir: str | os.PathLike) -> Path:
 # --------------------------------------------------------------------------------------------
 
 
-def _write_xml(root: ET.Element, path: Path) -> None:
-    """Write an XDMF tree atomically (a reader never sees a half-written file)."""
-    ET.indent(root, space="  ")
-    tmp = path.with_name(path.name + ".tmp")
-    ET.ElementTree(root).write(tmp, encoding="utf-8", xml_declaration=True)
-    os.replace(tmp, path)
-
-
 def _data_item(parent: ET.Element, h5_name: str, dataset: str,
                layout: tuple[tuple[int, ...], np.dtype]) -> None:
     """An HDF DataItem of a dataset with the given (shape, dtype)."""
@@ -190,8 +191,30 @@ def _data_item(parent: ET.Element, h5_name: str, dataset: str,
                   Format="HDF").text = f"{h5_name}:{dataset}"
 
 
+class _Series:
+    """An XDMF temporal collection that grows by appending: rank 0 writes each grid before
+    the closing tags, so a write costs the same at frame 1 000 as at frame 1 and the file
+    is a whole XDMF after every frame."""
+
+    _TAIL = b"</Grid>\n</Domain>\n</Xdmf>\n"
+
+    def __init__(self, path: Path, name: str):
+        self.path = path
+        head = ('<?xml version="1.0" encoding="utf-8"?>\n<Xdmf Version="3.0">\n<Domain>\n'
+                f'<Grid Name="{name}" GridType="Collection" CollectionType="Temporal">\n')
+        path.write_bytes(head.encode() + self._TAIL)
+
+    def append(self, grid: ET.Element) -> None:
+        ET.indent(grid, space="  ")
+        with open(self.path, "r+b") as f:
+            f.seek(-len(self._TAIL), os.SEEK_END)
+            f.write(ET.tostring(grid) + b"\n" + self._TAIL)
+            f.truncate()
+
+
 class ParaViewWriter:
-    """XDMF/HDF5 time series of the FE mesh and the particles for ParaView.
+    """XDMF/HDF5 time series of the FE mesh and the particles for ParaView (and Python:
+    :func:`read_series`).
 
     Collective: construct, :meth:`write` and :meth:`close` on every rank of ``comm``. Use as a
     context manager to close the files. See the module docstring for the file layout.
@@ -211,20 +234,25 @@ class ParaViewWriter:
         self.particles = particles
         msh = fe.msh
         V0 = _dolfinx.dg0_space(msh)
-        V2 = _dolfinx.dg0_vector_space(msh, 2)
         self._dof0 = _dolfinx.cell_dofs(V0)[: fe.n_cells, 0]
-        self._dof2 = _dolfinx.cell_dofs(V2)[: fe.n_cells, 0]
         self._functions = {}
         for name in FE_FIELDS:
-            f = dolfinx.fem.Function(V2 if name == "velocity" else V0)
+            f = dolfinx.fem.Function(fe.V if name in NODE_FIELDS else V0)
             f.name = name
             self._functions[name] = f
+        self._x0 = np.asarray(fe.scene.x0)[fe.geo_of_node, :2]
         self.fe_path = self.out_dir / f"{_FE_NAME}.xdmf"
         self.particles_path = self.out_dir / f"{_PARTICLE_NAME}.xdmf"
-        self._xdmf = _dolfinx.xdmf_file(comm, str(self.fe_path), "w")
+        self.frames_dir = self.out_dir / _FRAMES
+        self._fe_series = self._particle_series = None
+        if comm.rank == 0:
+            self.frames_dir.mkdir(exist_ok=True)
+            self._fe_series = _Series(self.fe_path, _FE_NAME)
+            self.particles_path.unlink(missing_ok=True)
+            self.particles_path.with_suffix(".h5").unlink(missing_ok=True)
+        comm.barrier()
         self.times: list[float] = []
         self.particle_steps: list[tuple[float, int]] = []  # (time s, number of particles)
-        self._particle_layouts: list[dict] = []  # dataset name -> (shape, dtype) per step
         self._closed = False
 
     def __enter__(self) -> ParaViewWriter:
@@ -246,49 +274,45 @@ class ParaViewWriter:
         self.times.append(float(t))
 
     def _write_fe(self, t: float) -> None:
+        """One DOLFINx XDMF file set per frame in frames/ (its heavy data; DOLFINx rewrites
+        a file's whole XML at each write, so one file per frame keeps that small), and its
+        grid appended to fe.xdmf."""
         fe = self.fe
-        msh = fe.msh
         fe.set_geometry()  # the mesh geometry must be the current node positions
-        for name, value in cell_fields(fe).items():
-            f = self._functions[name]
-            if name == "velocity":
-                f.x.array.reshape(-1, 2)[self._dof2] = value
+        values = {**cell_fields(fe), "velocity": fe.v, "displacement": fe.x - self._x0}
+        for name, f in self._functions.items():
+            if name in NODE_FIELDS:
+                f.x.array.reshape(-1, 2)[:] = values[name]
             else:
-                f.x.array[self._dof0] = value
-            _dolfinx.scatter_forward(f.x)  # owned cell values -> ghost cells
-        # One mesh grid per time (the geometry moves); the functions point to it.
-        mesh_name = f"{_FE_NAME}_mesh_{len(self.times):06d}"
-        user_name = msh.name
-        msh.name = mesh_name
-        try:
-            self._xdmf.write_mesh(msh)
+                f.x.array[self._dof0] = values[name]
+                _dolfinx.scatter_forward(f.x)  # owned cell values -> ghost cells
+        stem = f"{_FE_NAME}_{len(self.times):06d}"
+        path = self.frames_dir / f"{stem}.xdmf"
+        with _dolfinx.xdmf_file(self.comm, str(path), "w") as xdmf:
+            xdmf.write_mesh(fe.msh)
             for f in self._functions.values():
-                self._xdmf.write_function(f, t, mesh_xpath=_XPATH_MESH.format(mesh_name))
-        finally:
-            msh.name = user_name
+                xdmf.write_function(f, t)
         if self.comm.rank == 0:
-            self._rewrite_fe_xml(len(self.times) + 1)
+            self._fe_series.append(self._frame_grid(path, t))
+            path.unlink()  # (its grid is in fe.xdmf now; the .h5 stays)
 
-    def _rewrite_fe_xml(self, n_steps: int) -> None:
-        """Rank 0: turn DOLFINx's XML (mesh grids + one collection per function) into one
-        temporal collection of uniform grids with geometry, topology and all attributes."""
-        domain = ET.parse(self.fe_path).getroot().find("Domain")
-        grids = domain.findall("Grid")
-        meshes = {g.get("Name"): g for g in grids if g.get("GridType") == "Uniform"}
-        series = {g.get("Name"): list(g) for g in grids if g.get("CollectionType") == "Temporal"}
-        root = ET.Element("Xdmf", Version="3.0")
-        collection = ET.SubElement(ET.SubElement(root, "Domain"), "Grid", Name=_FE_NAME,
-                                   GridType="Collection", CollectionType="Temporal")
-        for k in range(n_steps):
-            mesh = meshes[f"{_FE_NAME}_mesh_{k:06d}"]
-            steps = [series[name][k] for name in FE_FIELDS]
-            grid = ET.SubElement(collection, "Grid", Name=_FE_NAME, GridType="Uniform")
-            grid.append(steps[0].find("Time"))
-            grid.append(mesh.find("Topology"))
-            grid.append(mesh.find("Geometry"))
-            for step in steps:
-                grid.append(step.find("Attribute"))
-        _write_xml(root, self.fe_path)
+    def _frame_grid(self, path: Path, t: float) -> ET.Element:
+        """Rank 0: one Uniform grid of the frame (geometry, topology, every field) from the
+        XML DOLFINx wrote, its heavy data named from out_dir."""
+        grids = ET.parse(path).getroot().find("Domain").findall("Grid")
+        mesh = next(g for g in grids if g.get("GridType") == "Uniform")
+        series = {g.get("Name"): g.find("Grid") for g in grids
+                  if g.get("CollectionType") == "Temporal"}
+        grid = ET.Element("Grid", Name=_FE_NAME, GridType="Uniform")
+        ET.SubElement(grid, "Time", Value=repr(float(t)))
+        grid.append(mesh.find("Topology"))
+        grid.append(mesh.find("Geometry"))
+        for name in FE_FIELDS:
+            grid.append(series[name].find("Attribute"))
+        for item in grid.iter("DataItem"):
+            if item.get("Format") == "HDF":
+                item.text = f"{_FRAMES}/{item.text.strip()}"
+        return grid
 
     def _write_particles(self, t: float) -> None:
         # Every rank takes part in the gather if any rank has a particle set.
@@ -311,42 +335,74 @@ class ParaViewWriter:
             if name == "velocity":  # ParaView vectors have 3 components
                 value = np.column_stack([value, np.zeros(n)])
             arrays[name] = value
+        group = f"step_{k:06d}"
         with h5py.File(h5_path, "w" if k == 0 else "a") as h5:
-            group = h5.create_group(f"step_{k:06d}")
-            group.attrs["time"] = float(t)
+            g = h5.create_group(group)
+            g.attrs["time"] = float(t)
             for name, value in arrays.items():
-                group.create_dataset(name, data=value)
+                g.create_dataset(name, data=value)
+        if self._particle_series is None:
+            self._particle_series = _Series(self.particles_path, _PARTICLE_NAME)
+        self._particle_series.append(self._particle_grid(t, n, group, arrays, h5_path.name))
         self.particle_steps.append((float(t), n))
-        self._particle_layouts.append({k_: (v.shape, v.dtype) for k_, v in arrays.items()})
-        self._write_particle_xml()
 
-    def _write_particle_xml(self) -> None:
-        """Rank 0: the light XML of all particle steps so far."""
-        h5_name = self.particles_path.with_suffix(".h5").name
-        root = ET.Element("Xdmf", Version="3.0")
-        collection = ET.SubElement(ET.SubElement(root, "Domain"), "Grid", Name=_PARTICLE_NAME,
-                                   GridType="Collection", CollectionType="Temporal")
-        for k, ((t, n), layout) in enumerate(zip(self.particle_steps, self._particle_layouts)):
-            group = f"/step_{k:06d}"
-            grid = ET.SubElement(collection, "Grid", Name=_PARTICLE_NAME, GridType="Uniform")
-            ET.SubElement(grid, "Time", Value=repr(t))
-            topo = ET.SubElement(grid, "Topology", TopologyType="Polyvertex",
-                                 NumberOfElements=str(n), NodesPerElement="1")
-            _data_item(topo, h5_name, f"{group}/connectivity", layout["connectivity"])
-            geo = ET.SubElement(grid, "Geometry", GeometryType="XY")
-            _data_item(geo, h5_name, f"{group}/geometry", layout["geometry"])
-            for name in PARTICLE_FIELDS:
-                kind = "Vector" if name == "velocity" else "Scalar"
-                att = ET.SubElement(grid, "Attribute", Name=name, AttributeType=kind,
-                                    Center="Node")
-                _data_item(att, h5_name, f"{group}/{name}", layout[name])
-        _write_xml(root, self.particles_path)
+    @staticmethod
+    def _particle_grid(t: float, n: int, group: str, arrays, h5_name: str) -> ET.Element:
+        grid = ET.Element("Grid", Name=_PARTICLE_NAME, GridType="Uniform")
+        ET.SubElement(grid, "Time", Value=repr(float(t)))
+        topo = ET.SubElement(grid, "Topology", TopologyType="Polyvertex",
+                             NumberOfElements=str(n), NodesPerElement="1")
+        layout = {k: (v.shape, v.dtype) for k, v in arrays.items()}
+        _data_item(topo, h5_name, f"/{group}/connectivity", layout["connectivity"])
+        geo = ET.SubElement(grid, "Geometry", GeometryType="XY")
+        _data_item(geo, h5_name, f"/{group}/geometry", layout["geometry"])
+        for name in PARTICLE_FIELDS:
+            kind = "Vector" if name == "velocity" else "Scalar"
+            att = ET.SubElement(grid, "Attribute", Name=name, AttributeType=kind,
+                                Center="Node")
+            _data_item(att, h5_name, f"/{group}/{name}", layout[name])
+        return grid
 
     def close(self) -> None:
-        """Collective. Close the files (idempotent)."""
-        if not self._closed:
-            self._xdmf.close()
-            self._closed = True
+        """Collective. Close the writer (idempotent; every frame is complete on disk as soon
+        as :meth:`write` returns)."""
+        self._closed = True
+
+
+def read_series(path: str | os.PathLike) -> list[dict]:
+    """The frames of a series that :class:`ParaViewWriter` wrote (``fe.xdmf`` or
+    ``particles.xdmf``), in time order: each a dict with ``time`` (s), ``points`` (n, 2)
+    m, ``cells`` ((m, 3) node indices of the triangles; None for particles) and ``fields``
+    (name -> array: per cell or per point, vectors with 3 components as ParaView has them).
+    (meshio's TimeSeriesReader reads every frame on the first frame's points; this reads
+    each frame's own.) Any rank may call it; it reads with h5py."""
+    import h5py
+
+    path = Path(path)
+    files: dict[str, h5py.File] = {}
+
+    def read(item: ET.Element) -> np.ndarray:
+        name, dataset = item.text.strip().split(":")
+        if name not in files:
+            files[name] = h5py.File(path.parent / name, "r")
+        return files[name][dataset][()]
+
+    frames = []
+    try:
+        for grid in ET.parse(path).getroot().find("Domain").find("Grid").findall("Grid"):
+            topo = grid.find("Topology")
+            points = read(grid.find("Geometry/DataItem"))[:, :2]
+            cells = (None if topo.get("TopologyType") == "Polyvertex"
+                     else read(topo.find("DataItem")))
+            fields = {a.get("Name"): read(a.find("DataItem")) for a in grid.findall("Attribute")}
+            frames.append({"time": float(grid.find("Time").get("Value")), "points": points,
+                           "cells": cells,
+                           "fields": {k: v.reshape(len(v), -1)[:, 0] if v.ndim == 2
+                                      and v.shape[1] == 1 else v for k, v in fields.items()}})
+    finally:
+        for f in files.values():
+            f.close()
+    return sorted(frames, key=lambda fr: fr["time"])
 
 
 def _empty_particle_fields() -> dict[str, np.ndarray]:

@@ -32,7 +32,7 @@ import numpy as np
 import pytest
 from mpi4py import MPI
 
-from fesph_fenicsx.output import FE_COLORS, PARTICLE_COLORS
+from fesph_fenicsx.output import FE_COLORS, PARTICLE_COLORS, read_series
 
 COMM = MPI.COMM_WORLD
 ROOT = Path(__file__).resolve().parents[2]
@@ -146,9 +146,30 @@ def check_run(out: Path, ranks: int) -> dict:
 
     check_figure(out / "deformation_final.png", summary["n_particles"])
     assert not (out / "deformation_10us.png").exists()  # 10 µs is past the end time
-    assert (out / "fe.xdmf").stat().st_size > 0
-    assert (out / "fe.h5").stat().st_size > 0
+    check_frames(out, summary, every=END_TIME / 2)
     return summary
+
+
+def check_frames(out: Path, summary: dict, every: float) -> None:
+    """The ParaView series read back with output.read_series: a frame at t = 0 with the
+    initial state (no displacement, the impact velocity at every node), one per ``every``
+    of simulated time up to the run's end and a last one at its end, with the run's
+    particle count."""
+    frames = read_series(out / "fe.xdmf")
+    times = [f["time"] for f in frames]
+    t_end = summary["end_time_s"]
+    expected = 1 + math.floor(t_end / every * (1 + 1e-9))
+    assert len(frames) in (expected, expected + 1) and times[0] == 0.0, times
+    assert times[-1] == t_end and summary["paraview_frames"] == len(frames)
+    first = frames[0]["fields"]  # (DOLFINx evaluates P1 fields at the nodes: round-off)
+    np.testing.assert_array_equal(first["displacement"], 0.0)
+    np.testing.assert_allclose(first["velocity"][:, :2],
+                               np.tile([0.0, -221.0], (len(frames[0]["points"]), 1)),
+                               rtol=1e-14, atol=0.0)
+    if summary["n_particles"]:
+        particles = read_series(out / "particles.xdmf")
+        assert particles[-1]["time"] == t_end
+        assert len(particles[-1]["points"]) == summary["n_particles"]
 
 
 def check_figure(path: Path, n_particles: int) -> None:
@@ -252,24 +273,19 @@ def interrupt_demo(prefix: list[str], out: Path, signum: int) -> tuple[int, int,
 def check_interrupted(out: Path, rows_before: int) -> None:
     """summary.json says interrupted; history.csv has the rows up to the signal and a few
     more (the steps to the end of the step under way); every ParaView frame reads back."""
-    import h5py
-
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "interrupted" and summary["signal"] in (2, 15), summary
     with open(out / "history.csv", newline="") as f:
         times = [float(r["time"]) for r in csv.DictReader(f)]
     assert len(times) >= rows_before and times[-1] <= summary["end_time_s"] < 1e-3
     assert summary["end_time_s"] >= times[rows_before - 1]
-    with h5py.File(out / "fe.h5", "r") as h5:  # (unreadable when killed mid-write)
-        frames = list(h5["Mesh"])
-        assert len(frames) >= 10
-        for name in frames:
-            x = h5["Mesh"][name]["geometry"][()]
-            assert np.isfinite(x).all() and x.shape[0] > 0
-    with h5py.File(out / "particles.h5", "r") as h5:
-        assert len(h5) >= 1
-        for step in h5.values():
-            assert np.isfinite(step["geometry"][()]).all()
+    frames = read_series(out / "fe.xdmf")
+    assert len(frames) >= 10 and frames[-1]["time"] == summary["end_time_s"]
+    for frame in frames:
+        assert frame["points"].shape[0] > 0 and np.isfinite(frame["points"]).all()
+        assert all(np.isfinite(v).all() for v in frame["fields"].values())
+    particles = read_series(out / "particles.xdmf")
+    assert particles and all(np.isfinite(p["points"]).all() for p in particles)
 
 
 @serial_only

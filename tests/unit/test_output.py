@@ -99,11 +99,15 @@ def gather(arr: np.ndarray) -> np.ndarray:
 
 
 def expected_fe(fe: FESolid) -> dict[str, np.ndarray]:
-    """Every rank's cell values in rank order, computed independently of output.py."""
+    """Every rank's cell and (owned) node values in rank order, computed independently of
+    output.py."""
     s = fe.state.sdev
     vm = np.sqrt(1.5 * (s**2).sum(axis=(1, 2)))
-    return {"centroid": gather(fe.x[fe.cells].mean(axis=1)),
-            "velocity": gather(fe.v[fe.cells].mean(axis=1)), "pressure": gather(fe.state.p),
+    o = slice(0, fe.n_owned_nodes)
+    x0 = np.asarray(fe.scene.x0)[fe.geo_of_node, :2]
+    return {"centroid": gather(fe.x[fe.cells].mean(axis=1)), "node": gather(fe.x[o]),
+            "velocity": gather(fe.v[o]), "displacement": gather((fe.x - x0)[o]),
+            "pressure": gather(fe.state.p),
             "von_mises": gather(vm), "plastic_strain": gather(fe.state.eps_p),
             "density": gather(fe.state.rho), "body": gather(fe.body),
             "active": gather(fe.active & ~fe.failed)}
@@ -162,16 +166,34 @@ def test_paraview_series(shared_dir, particles):
         att = {a.get("Name"): h5_dataset(path, a.find("DataItem"))
                for a in step.findall("Attribute")}
         assert set(att) == set(output.FE_FIELDS)
-        np.testing.assert_allclose(att["velocity"][:, :2], exp["velocity"][order], rtol=RTOL,
-                                   atol=RTOL * np.abs(exp["velocity"]).max())
-        np.testing.assert_array_equal(att["velocity"][:, 2], 0.0)
+        centers = {a.get("Name"): a.get("Center") for a in step.findall("Attribute")}
+        assert {k for k, c in centers.items() if c == "Node"} == set(output.NODE_FIELDS)
+        # Node fields: match written points to the owned nodes by position.
+        dist, nodes = cKDTree(exp["node"]).query(x[:, :2])
+        assert dist.max() < 1e-12 * R and sorted(set(nodes.tolist())) == list(
+            range(len(exp["node"])))
+        for name in output.NODE_FIELDS:
+            np.testing.assert_allclose(att[name][:, :2], exp[name][nodes], rtol=RTOL,
+                                       atol=RTOL * np.abs(exp[name]).max(), err_msg=name)
+            np.testing.assert_array_equal(att[name][:, 2], 0.0)
         for name in ("pressure", "von_mises", "plastic_strain", "density", "body", "active"):
             np.testing.assert_allclose(att[name].ravel(), exp[name][order], rtol=RTOL,
                                        err_msg=name)
     with meshio.xdmf.TimeSeriesReader(path) as reader:  # a third-party reader parses it
         _, cells_io = reader.read_points_cells()
         assert reader.num_steps == len(T) and len(cells_io[0].data) == len(exp["pressure"])
-        assert set(reader.read_data(1)[2]) == set(output.FE_FIELDS)
+        _, point_data, cell_data = reader.read_data(1)
+        assert set(point_data) == set(output.NODE_FIELDS)
+        assert set(point_data) | set(cell_data) == set(output.FE_FIELDS)
+    # The package's reader: every frame on its own points (meshio keeps the first frame's).
+    frames = output.read_series(path)
+    assert [f["time"] for f in frames] == list(T)
+    for frame, step in zip(frames, steps):
+        np.testing.assert_array_equal(frame["points"],
+                                      h5_dataset(path, step.find("Geometry/DataItem"))[:, :2])
+        assert frame["cells"].shape == (len(expected[0]["pressure"]), 3)
+        assert set(frame["fields"]) == set(output.FE_FIELDS)
+    assert not np.array_equal(frames[0]["points"], frames[1]["points"])  # the mesh moved
 
     # Particles: one file set, Polyvertex grids, all ranks' particles.
     ppath = shared_dir / "particles.xdmf"
@@ -200,6 +222,31 @@ def test_paraview_series(shared_dir, particles):
     with meshio.xdmf.TimeSeriesReader(ppath) as reader:
         points, cells_io = reader.read_points_cells()
         assert reader.num_steps == len(T) and len(points) == len(expected_p[0]["h"])
+    frames = output.read_series(ppath)
+    assert [f["time"] for f in frames] == list(T)
+    for frame, exp in zip(frames, expected_p):
+        assert frame["cells"] is None
+        np.testing.assert_array_equal(frame["points"], exp["geometry"])
+        np.testing.assert_array_equal(frame["fields"]["h"], exp["h"])
+
+
+def test_the_series_is_whole_after_every_frame(shared_dir):
+    """fe.xdmf grows by appending a grid per frame and parses after each one (a run that
+    stops anywhere leaves a series that reads back); a frame writes the same bytes to it
+    whatever frames came before."""
+    fe = make_fe()
+    sizes = []
+    with output.ParaViewWriter(COMM, shared_dir, fe) as writer:
+        for k in range(4):
+            writer.write(k * 1e-6)
+            if COMM.rank == 0:
+                grids = ET.parse(shared_dir / "fe.xdmf").getroot().findall("Domain/Grid/Grid")
+                assert len(grids) == k + 1
+                sizes.append((shared_dir / "fe.xdmf").stat().st_size)
+    if COMM.rank == 0:
+        growth = np.diff(sizes)
+        assert growth.max() - growth.min() <= 8  # (the digits of the time and frame number)
+        assert len(output.read_series(shared_dir / "fe.xdmf")) == 4
 
 
 def color_mask(img: np.ndarray, color: str) -> np.ndarray:
