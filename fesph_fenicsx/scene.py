@@ -63,10 +63,13 @@ class Body:
 
 @dataclass(frozen=True)
 class RigidWall:
-    """A planar, frictionless, rigid wall: points are kept on the side the normal points to."""
+    """A planar, frictionless, rigid wall: points are kept on the side the normal points to.
+    With a ``velocity`` (m/s) the wall moves (a piston): its point is ``point + velocity t``;
+    the work it does on the bodies is booked (Simulation.booked "contact")."""
 
-    point: tuple[float, float] = (0.0, 0.0)  # m
+    point: tuple[float, float] = (0.0, 0.0)  # m, at t = 0
     normal: tuple[float, float] = (0.0, 1.0)  # unit vector, normalised here
+    velocity: tuple[float, float] = (0.0, 0.0)  # m/s
 
     def __post_init__(self) -> None:
         n = np.asarray(self.normal, dtype=float)
@@ -80,6 +83,11 @@ class RigidWall:
             raise ValueError(f"RigidWall: field 'point' must be two finite numbers (m), "
                              f"got {self.point!r}")
         object.__setattr__(self, "point", (float(p[0]), float(p[1])))
+        u = np.asarray(self.velocity, dtype=float)
+        if u.shape != (2,) or not np.isfinite(u).all():
+            raise ValueError(f"RigidWall: field 'velocity' must be two finite numbers (m/s), "
+                             f"got {self.velocity!r}")
+        object.__setattr__(self, "velocity", (float(u[0]), float(u[1])))
 
 
 @dataclass

@@ -1,5 +1,6 @@
 """Rigid, frictionless, planar walls on point velocities (ALGORITHM.md §5.2: a master of
-infinite mass). A wall pushes and never pulls."""
+infinite mass). A wall pushes and never pulls; a moving wall (a piston) pushes at its own
+normal speed."""
 
 from __future__ import annotations
 
@@ -8,34 +9,43 @@ import numpy as np
 from ..jit import kernel
 
 
-def wall_arrays(walls) -> tuple[np.ndarray, np.ndarray]:
-    """(points (k, 2) m, unit normals (k, 2)) of :class:`~fesph_fenicsx.scene.RigidWall`\\ s:
-    the ``walls`` argument of :func:`wall_constraint`."""
+def wall_arrays(walls) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(points at t = 0 (k, 2) m, unit normals (k, 2), velocities (k, 2) m/s) of
+    :class:`~fesph_fenicsx.scene.RigidWall`\\ s: the ``walls`` argument of the kernels
+    (:func:`move_walls` puts the points where the walls are at a time)."""
     points = np.array([w.point for w in walls], dtype=np.float64).reshape(-1, 2)
     normals = np.array([w.normal for w in walls], dtype=np.float64).reshape(-1, 2)
-    return points, normals
+    velocities = np.array([w.velocity for w in walls], dtype=np.float64).reshape(-1, 2)
+    return points, normals, velocities
+
+
+def move_walls(walls, points0: np.ndarray, t: float) -> None:
+    """In place on ``walls``' points: where the walls are at time t (s)."""
+    walls[0][:] = points0 + t * walls[2]
 
 
 @kernel
 def wall_constraint(x, v_old, v, mass, reach, n_owned, dt, walls):  # pragma: no cover
     """Walls on point velocities, in place on ``v`` (v^{n+½}).
 
-    For each wall (point p, unit normal n into the allowed side) a point (a node, or a
-    particle centre ``reach[i]`` from its surface; ``reach`` of length 0 for 0) that would
-    cross it in this step gets the normal velocity that puts it on the wall:
-    gap = max((x − p)·n − reach, 0), v·n ≥ −gap/dt. Returns the work the walls take out of
-    the first ``n_owned`` points, −Σ m Δv·(v^{n−½} + v^{n+½})/2, J (zero for a point
-    resting on the wall, ½mv² for a point stopped dead).
+    For each wall (point p at tⁿ, unit normal n into the allowed side, velocity u) a point
+    (a node, or a particle centre ``reach[i]`` from its surface; ``reach`` of length 0 for 0)
+    that would cross it in this step gets the normal velocity that puts it on the wall at
+    tⁿ⁺¹: gap = max((x − p)·n − reach, 0), v·n ≥ u·n − gap/dt. Returns the work the walls
+    take out of the first ``n_owned`` points, −Σ m Δv·(v^{n−½} + v^{n+½})/2, J (zero for a
+    point resting on a wall at rest, ½mv² for a point stopped dead; negative for the work
+    a moving wall does on the points).
     """
-    wall_p, wall_n = walls
+    wall_p, wall_n, wall_u = walls
     removed = 0.0
     for w in range(wall_p.shape[0]):
         nx, ny = wall_n[w, 0], wall_n[w, 1]
+        un = wall_u[w, 0] * nx + wall_u[w, 1] * ny
         for i in range(x.shape[0]):
             r = reach[i] if reach.shape[0] else 0.0
             gap = max((x[i, 0] - wall_p[w, 0]) * nx + (x[i, 1] - wall_p[w, 1]) * ny - r, 0.0)
             vn = v[i, 0] * nx + v[i, 1] * ny
-            limit = -gap / dt
+            limit = un - gap / dt
             if vn < limit:
                 dvx, dvy = (limit - vn) * nx, (limit - vn) * ny
                 v[i, 0] += dvx
@@ -50,7 +60,7 @@ def wall_constraint(x, v_old, v, mass, reach, n_owned, dt, walls):  # pragma: no
 def wall_gap(px, py, walls):  # pragma: no cover
     """The smallest signed distance (m) of the point (px, py) to the walls, positive on
     their allowed side; inf without walls."""
-    wall_p, wall_n = walls
+    wall_p, wall_n = walls[0], walls[1]
     gap = np.inf
     for w in range(wall_p.shape[0]):
         gap = min(gap, (px - wall_p[w, 0]) * wall_n[w, 0] + (py - wall_p[w, 1]) * wall_n[w, 1])

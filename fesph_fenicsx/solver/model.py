@@ -10,7 +10,7 @@ import numpy as np
 from mpi4py import MPI
 
 from ..contact.surface import FEBoundary
-from ..contact.walls import wall_arrays
+from ..contact.walls import move_walls, wall_arrays
 from ..fe import FESolid
 from ..materials import Material, PointParameters
 from ..scene import Scene
@@ -60,7 +60,8 @@ class Model:
         materials: the scene's materials in body order (their index is the ``mat`` of a
             particle and the ``material_index`` of a cell).
         fe: the FE solid; particles: the particle set.
-        walls: (points, unit normals) of the rigid walls, for the kernels.
+        walls: (points, unit normals, velocities) of the rigid walls, for the kernels (the
+            points where the walls are now: :meth:`move_walls`).
         ledger: the booked energy (:class:`Ledger`).
         timers: wall time per stage.
         node_tol: a node this close to a wall or the axis is on it, m.
@@ -81,6 +82,8 @@ class Model:
             self.fe = FESolid(scene, self.materials)
         self.particles = ParticleSet()
         self.walls = wall_arrays(scene.walls)
+        self._walls0 = self.walls[0].copy()  # m, the points at t = 0
+        self.walls_move = bool(np.any(self.walls[2]))
         # m: a node this close to a wall or the axis is on it (the same on every rank).
         self.node_tol = 1e-6 * math.sqrt(self.comm.allreduce(
             float(self.fe.area0.min(initial=math.inf)), op=MPI.MIN))
@@ -92,6 +95,11 @@ class Model:
         self._errors: list[str] = []
         self._par_key: tuple | None = None
         self._radius_key: tuple | None = None
+
+    def move_walls(self, t: float) -> None:
+        """Put the moving walls where they are at time t, s (in place: every stage holds
+        the same arrays)."""
+        move_walls(self.walls, self._walls0, t)
 
     # -- errors ---------------------------------------------------------------------------
     def report(self, message: str) -> None:

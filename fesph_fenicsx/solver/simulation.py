@@ -197,6 +197,8 @@ class Simulation:
         """Collective. Advance by one time step (the phases of :meth:`plan`)."""
         self._dt = dt = self._time_step()
         self._dt_avg = 0.5 * dt if self.n == 0 else 0.5 * (self.dt_prev + dt)
+        if self.model.walls_move:
+            self.model.move_walls(self.t)
         try:
             self._run_phase("predict")
             if self.t >= self._next_history:

@@ -247,9 +247,9 @@ def test_indexed_equals_independent_and_shared_nodes_conserve():
 # The rigid wall (contact.walls.wall_constraint: the predictor's constraint on v^{n+½})
 # --------------------------------------------------------------------------------------------
 def wall(point, normal):
-    """The ``walls`` argument of wall_constraint for one wall (unit normal)."""
+    """The ``walls`` argument of wall_constraint for one wall at rest (unit normal)."""
     n = np.asarray(normal, dtype=float)
-    return (np.array([point], dtype=float), np.array([n / np.hypot(*n)]))
+    return (np.array([point], dtype=float), np.array([n / np.hypot(*n)]), np.zeros((1, 2)))
 
 
 def test_wall_is_infinite_mass_slide_line():
