@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -62,27 +63,35 @@ CASES = {
 # -
 
 
-def run_one(comm, case: str, method: str, cell_size: float, figure_times, out_dir: Path,
-            quiet: bool, n_paraview: int, sph_energy: str, velocity: float | None
-            ) -> tuple[dict, dict]:
-    """One method: the run, its figures and history. Returns its summary and, per figure
-    time, a snapshot of what the figures draw (for the side-by-side panels)."""
-    scene = rod_target_scene(comm, case, cell_size, v0=velocity)
-    lattice = rod_target_lattice(case, cell_size) if method == "sph" else None
-    end_time = max(figure_times)
-    sim = Simulation(scene, Settings(method=method, end_time=end_time, rest_fraction=None,
-                                     lattice=lattice, sph_energy=sph_energy),
-                     history_measures=rod_target_measures)
+def run_one(comm, args, method: str | None, cell_size: float | None, figure_times,
+            out_dir: Path) -> tuple[dict, dict]:
+    """One method (None: the run of the checkpoint ``args.restart``): the run, its figures
+    and history. Returns its summary and, per figure time, a snapshot of what the figures
+    draw (for the side-by-side panels)."""
+    quiet, n_paraview = args.quiet, args.paraview
+    if args.restart:
+        sim = Simulation.restart(args.restart, comm, history_measures=rod_target_measures)
+        method = sim.settings.method
+    else:
+        scene = rod_target_scene(comm, args.case, cell_size, v0=args.velocity)
+        lattice = rod_target_lattice(args.case, cell_size) if method == "sph" else None
+        sim = Simulation(scene, Settings(method=method, end_time=max(figure_times),
+                                         rest_fraction=None, lattice=lattice,
+                                         sph_energy=args.sph_energy),
+                         history_measures=rod_target_measures)
+    end_time = sim.settings.end_time
     at, shots = {}, {}
-    pending = list(figure_times)
+    pending = [t for t in figure_times if t > sim.t]
+    every = args.checkpoint_every or math.inf
+    next_checkpoint = [sim.t + every]
     writer = None
     if n_paraview:  # one series per method: OUT/paraview_<method>/fe.xdmf, particles.xdmf
         writer = ParaViewWriter(comm, out_dir / f"paraview_{method}", sim.fe,
                                 sim.output_particles())
     pv = {"next": 0.0, "dt": end_time / n_paraview if n_paraview else None}
-    if writer is not None:  # the first frame: the state at t = 0
-        writer.write(0.0)
-        pv["next"] = pv["dt"]
+    if writer is not None:  # the first frame: the state at the start
+        writer.write(sim.t)
+        pv["next"] = sim.t + pv["dt"]
     history = HistoryCSV(out_dir / f"history_{method}.csv", comm)  # written as the run goes
 
     def outputs(sim: Simulation) -> None:
@@ -99,6 +108,9 @@ def run_one(comm, case: str, method: str, cell_size: float, figure_times, out_di
                                  sim.output_particles(), label)
             at[t_fig] = {"particles": sim.particles.n, **rod_target_measures(sim)}
             shots[t_fig] = (label, *snapshot(sim.fe, sim.output_particles()))
+        if sim.t >= next_checkpoint[0]:
+            sim.checkpoint(out_dir / "checkpoints" / f"{method}_t{sim.t * 1e6:010.4f}us.pkl")
+            next_checkpoint[0] += every
 
     progress = Progress(comm, end_time, enabled=False if quiet else None)
     t0, c0 = time.perf_counter(), compile_seconds()
@@ -120,6 +132,7 @@ def run_one(comm, case: str, method: str, cell_size: float, figure_times, out_di
     history.close()
     summary = {
         "method": method, "cell_size_m": cell_size,
+        "restart": str(args.restart) if args.restart else None,
         "n_cells": comm.allreduce(int(sim.fe.n_cells)),
         "n_points_at_start": (sim.particles.n if method == "sph"
                               else comm.allreduce(int(sim.fe.n_cells))),
@@ -134,7 +147,7 @@ def run_one(comm, case: str, method: str, cell_size: float, figure_times, out_di
         "booked_J": {k: float(v) for k, v in sorted(sim.booked_totals().items())},
     }
     if comm.rank == 0 and not quiet and stopped is None:
-        print(f"{case} / {method}: {wall:.1f} s, {sim.n} steps")
+        print(f"{args.case} / {method}: {wall:.1f} s, {sim.n} steps")
         print(sim.timers.table(wall))
     return summary, shots
 
@@ -153,6 +166,12 @@ def main(argv=None) -> dict:
     p.add_argument("--times", type=cli.end_time, nargs="+", help="figure times, s (default: "
                    "the paper's); the runs end at the last one")
     p.add_argument("--out", type=Path, help="default: out_rod_<case>")
+    p.add_argument("--checkpoint-every", type=cli.end_time, metavar="DT",
+                   help="s of simulated time between checkpoints of each method's run "
+                   "(OUT/checkpoints/)")
+    p.add_argument("--restart", type=Path, metavar="PATH",
+                   help="continue the run saved in this checkpoint (its method and end "
+                   "time; pass the same --case and --cell-size); no other method runs")
     p.add_argument("--paraview", type=int, default=10,
                    help="ParaView outputs per method over the run (0: none)")
     p.add_argument("--quiet", action="store_true", help="no progress bar or tables")
@@ -168,16 +187,17 @@ def main(argv=None) -> dict:
     case = CASES[args.case]
     out_dir = check_writable(comm, args.out or Path(f"out_rod_{args.case}"))
     times = tuple(sorted(args.times or case["figure_times"]))
-    methods = tuple(args.methods or case["methods"])
+    methods = (None,) if args.restart else tuple(args.methods or case["methods"])
 
     results, shots = {}, {}
     for method in methods:
-        size = args.cell_size or case["cell_size"][method]
-        results[method], shots[method] = run_one(comm, args.case, method, size, times,
-                                                 out_dir, args.quiet, args.paraview,
-                                                 args.sph_energy, args.velocity)
-        if results[method]["status"] == "interrupted":
+        size = None if args.restart else args.cell_size or case["cell_size"][method]
+        summary, shot = run_one(comm, args, method, size, times, out_dir)
+        method = summary["method"]
+        results[method], shots[method] = summary, shot
+        if summary["status"] == "interrupted":
             break  # (the methods not run yet are left out)
+    methods = tuple(results)
     # The methods side by side at each figure time (the paper's layout).
     for t in times:
         panels = [shots[m][t] for m in methods if t in shots[m]]

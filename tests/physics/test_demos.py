@@ -547,3 +547,23 @@ def test_rod_half_space_case_runs(tmp_path):
     assert r["at"]["1us"]["penetration"] > 0.0
     assert r["at"]["1us"]["particles"] > 0
     assert r["energy_error"] < 0.02
+
+
+def test_rod_demo_restarted_from_a_checkpoint(tmp_path):
+    """The coupled rod on the plate with --checkpoint-every 1.5 µs, then again with --restart
+    from its first checkpoint: the measures at the figure time after the checkpoint (4 µs),
+    the steps, the end and the energy error are the same bits (in-process on every rank:
+    serially, and on 2 ranks under the parallel suite)."""
+    base = Path(COMM.bcast(str(tmp_path), root=0))
+    args = [*ROD_ARGS, "--methods", "coupled", "--paraview", "0"]
+    demo = load_demo("demo_rod_target")
+    first = demo.main([*args, "--checkpoint-every", "1.5e-6", "--out", str(base / "a")])
+    saved = sorted((base / "a" / "checkpoints").glob("coupled_*.pkl"))
+    assert len(saved) == 2, saved  # at 1.5 and 3 µs
+    again = demo.main([*ROD_ARGS, "--paraview", "0", "--restart", str(saved[1]), "--out",
+                       str(base / "b")])
+    a, b = first["methods"]["coupled"], again["methods"]["coupled"]
+    assert b["restart"] == str(saved[1]) and list(again["methods"]) == ["coupled"]
+    assert list(b["at"]) == ["4us"] and b["at"]["4us"] == a["at"]["4us"]
+    for k in ("status", "steps", "end_time_s", "energy_error", "booked_J"):
+        assert b[k] == a[k], k
