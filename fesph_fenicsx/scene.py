@@ -188,24 +188,27 @@ class Scene:
             raise ValueError(f"Scene: degenerate (zero-area) cell: {msgs[0]}")
         x2 = np.ascontiguousarray(x[:, :2])
         body = tagged[:geo.shape[0]]
-        self._check_velocities(x2, geo, body)
+        speeds = self._check_velocities(x2, geo, body)
         checks.check_folded_cells(self.msh, x2)
         checks.check_overlapping_bodies(comm, x2, geo, body, {t: self.body_names.get(t, t)
                                                               for t in self.bodies})
         self._check_walls(x2, geo, body)
-        self._warn(x2, geo, body, cell_counts)
+        self._warn(x2, geo, body, cell_counts, speeds)
 
-    def _check_velocities(self, x, geo, body) -> None:
-        """Collective. A velocity function must give finite (n, 2) values at the nodes."""
-        problem = None
+    def _check_velocities(self, x, geo, body) -> dict[int, float]:
+        """Collective. A velocity function must give finite (n, 2) values at the nodes.
+        Returns each body's largest initial speed at its nodes, m/s."""
+        problem, speeds = None, {}
         for tag, b in self.bodies.items():
             try:
-                b.velocity_at(x[np.unique(geo[body == tag])])
+                v = b.velocity_at(x[np.unique(geo[body == tag])])
+                speeds[tag] = float(np.hypot(v[:, 0], v[:, 1]).max(initial=0.0))
             except Exception as err:  # (the user's function may raise anything)
                 problem = problem or f"body {self.body_names.get(tag, tag)!r}: {err}"
         checks.raise_collective(self.comm, problem)
+        return {t: self.comm.allreduce(v, op=MPI.MAX) for t, v in sorted(speeds.items())}
 
-    def _warn(self, x, geo, body, cell_counts) -> None:
+    def _warn(self, x, geo, body, cell_counts, speeds) -> None:
         """Collective. Warnings (rank 0) for a body in several pieces and for values far
         from what impact problems in SI units use."""
         names = {t: self.body_names.get(t, f"body{t}") for t in self.bodies}
@@ -216,10 +219,7 @@ class Scene:
                     "(nodes duplicated along a line?): a body has no contact with itself, so "
                     "its pieces pass through each other; merge the nodes (gmsh: Coherence) "
                     "or make each piece a body of its own")
-        tags = sorted(self.bodies)
-        extents = checks.body_extents(self.comm, x, geo, body, tags)
-        speeds = {t: self.comm.allreduce(float(np.hypot(*self.bodies[t].velocity_at(
-            x[np.unique(geo[body == t])]).T).max(initial=0.0)), op=MPI.MAX) for t in tags}
+        extents = checks.body_extents(self.comm, x, geo, body, sorted(self.bodies))
         checks.warn_implausible(self.comm, self.bodies, names, extents, cell_counts, speeds)
 
     def _check_walls(self, x, geo, tagged) -> None:
