@@ -63,13 +63,17 @@ class Body:
 
 @dataclass(frozen=True)
 class RigidWall:
-    """A planar, frictionless, rigid wall: points are kept on the side the normal points to.
-    With a ``velocity`` (m/s) the wall moves (a piston): its point is ``point + velocity t``;
-    the work it does on the bodies is booked (Simulation.booked "contact")."""
+    """A planar rigid wall: points are kept on the side the normal points to. With a
+    ``velocity`` (m/s) the wall moves (a piston): its point is ``point + velocity t``; the
+    work it does on the bodies is booked (``contact``, ``particle_contact``). With a
+    ``friction`` coefficient μ > 0 it resists sliding along it (Coulomb: at most μ times its
+    push; a point sticks when that suffices); the heat of sliding is booked (``friction``,
+    ``particle_friction``)."""
 
     point: tuple[float, float] = (0.0, 0.0)  # m, at t = 0
     normal: tuple[float, float] = (0.0, 1.0)  # unit vector, normalised here
     velocity: tuple[float, float] = (0.0, 0.0)  # m/s
+    friction: float = 0.0  # Coulomb coefficient μ, ≥ 0
 
     def __post_init__(self) -> None:
         n = np.asarray(self.normal, dtype=float)
@@ -88,6 +92,12 @@ class RigidWall:
             raise ValueError(f"RigidWall: field 'velocity' must be two finite numbers (m/s), "
                              f"got {self.velocity!r}")
         object.__setattr__(self, "velocity", (float(u[0]), float(u[1])))
+        mu = self.friction
+        if isinstance(mu, bool) or not isinstance(mu, (int, float, np.floating)) or not (
+                mu >= 0 and math.isfinite(mu)):
+            raise ValueError(f"RigidWall: field 'friction' must be a finite number >= 0 "
+                             f"(the Coulomb coefficient), got {mu!r}")
+        object.__setattr__(self, "friction", float(mu))
 
 
 @dataclass

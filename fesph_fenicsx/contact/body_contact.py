@@ -5,7 +5,8 @@ get the momentum-conserving velocity correction, and move by dt times their velo
 (both passes: projectile nodes on target segments, then target nodes on projectile
 segments). The surface is the boundary of the active, not failed cells (a failed cell leaves
 the sliding surfaces, §6), without the symmetry axis. Nodes are gathered and corrected
-identically on every rank; the work of the impulses is booked as ``body_contact``.
+identically on every rank; the work of the impulses is booked as ``body_contact``. A body
+pair with a Coulomb coefficient (``Settings.friction``) also resists sliding.
 """
 
 from __future__ import annotations
@@ -34,6 +35,13 @@ class BodyContact:
         self._surface = None
         self._candidates: dict[tuple[int, int], VerletPairs] = {}
         self.pairs_corrected = 0
+        index = {model.scene.body_names[t]: k for k, t in enumerate(fe.body_tags)}
+        # (slave body, master body) -> μ: friction acts in the pass with the first named
+        # body's nodes on the second's segments (one way, as LS-DYNA's slave side). Both
+        # passes with μ stop a sliding block 7 % short: the second pass's normal impulses
+        # are corrections of the first's, not load (tests/physics/test_friction.py).
+        self._friction = {(index[a], index[b]): mu
+                          for (a, b), mu in (model.settings.friction or {}).items()}
 
     def _surface_now(self):
         """Collective. (global ids, passes, exchange), kept while the numbers of active and
@@ -92,7 +100,8 @@ class BodyContact:
             if hits.slave.size == 0:
                 continue
             sl = slaves[hits.slave]
-            slide_line_apply(x, v, m, x, v, m, sl, sb, hits.segment, dt=dt)
+            slide_line_apply(x, v, m, x, v, m, sl, sb, hits.segment, dt=dt,
+                             friction=self._friction.get((a, b), 0.0))
             pairs += int(sl.size)
             touched += [sl, sb[hits.segment].ravel()]
         if not touched:

@@ -4,7 +4,9 @@ ALGORITHM.md §5.2. A *slave* point (an SPH particle or an FE boundary node of a
 that has penetrated a *master* segment (a boundary edge of the active FE region, end nodes
 1 → 2) gets a normal impulse exchange with the two end nodes so that, afterwards, its normal
 velocity equals the linearly interpolated normal velocity of the segment, and it is then put
-back on the segment. Tangential velocities are untouched (frictionless).
+back on the segment. Tangential velocities are untouched unless the pair has a Coulomb
+friction coefficient μ: then a tangential impulse of at most μ times the normal one, shared
+with the same weights, opposes the slip (and stops it when that suffices).
 
 Conventions (used by every function here):
 
@@ -117,7 +119,8 @@ def _pair_frame(xm, a, b, px, py):  # pragma: no cover
 
 
 @kernel
-def slide_line_kernel(slaves, masters, pairs, energy, approaching, dt):  # pragma: no cover
+def slide_line_kernel(slaves, masters, pairs, energy, approaching, dt,
+                      friction):  # pragma: no cover
     """Sequential Gauss–Seidel pass over the pairs, in place (see :func:`slide_line_apply`):
     ``slaves`` = (xs, vs, ms), ``masters`` = (xm, vm, mm), ``pairs`` = (slave, seg_nodes,
     segment); ``energy`` and ``approaching`` of each pair are written.
@@ -129,6 +132,11 @@ def slide_line_kernel(slaves, masters, pairs, energy, approaching, dt):  # pragm
     approaching pair gets the velocity solution and the points move by dt times their
     velocity change, so that the overlap stops growing (an overlap already there at xⁿ, a
     surface newly exposed by erosion, is left, not pushed out in one step).
+
+    With ``friction`` μ > 0 a pair that got the normal impulse J also gets a tangential one,
+    J_t = min(μJ, |s|/w) against the slip s = v_i·t − ((1 − ξ)v₁ + ξv₂)·t (t = (−n_y, n_x)),
+    shared as J is (momentum conserved); its energy, J_t|s| − ½wJ_t² ≥ 0, is added to the
+    pair's.
 
     Returns:
         −1 if all pairs were processed, else the index of the first pair with a degenerate
@@ -162,12 +170,37 @@ def slide_line_kernel(slaves, masters, pairs, energy, approaching, dt):  # pragm
                 _push(xm, b, -f2 * q * dt, nx, ny)
             energy[k] = 0.5 * g * q
             approaching[k] = True
+            if friction > 0.0:
+                energy[k] += _rub(slaves, masters, (i, a, b), (c1, c2, fi, f1, f2, w),
+                                  friction * q, (-ny, nx, dt))
         if dt == 0.0 and d < 0.0:
             gap = -d / w
             _push(xs, i, fi * gap, nx, ny)
             _push(xm, a, -f1 * gap, nx, ny)
             _push(xm, b, -f2 * gap, nx, ny)
     return _OK
+
+
+@kernel
+def _rub(slaves, masters, nodes, weights, limit, frame):  # pragma: no cover
+    """The Coulomb impulse of one pair (see :func:`slide_line_kernel`): at most ``limit``
+    (μJ) against the slip along ``frame`` = (t_x, t_y, dt), in place; returns its energy."""
+    xs, vs = slaves[0], slaves[1]
+    xm, vm = masters[0], masters[1]
+    i, a, b = nodes
+    c1, c2, fi, f1, f2, w = weights
+    tx, ty, dt = frame
+    slip = (vs[i, 0] * tx + vs[i, 1] * ty
+            - c1 * (vm[a, 0] * tx + vm[a, 1] * ty) - c2 * (vm[b, 0] * tx + vm[b, 1] * ty))
+    qt = min(limit, abs(slip) / w) * (1.0 if slip > 0.0 else -1.0)
+    _push(vs, i, -fi * qt, tx, ty)
+    _push(vm, a, f1 * qt, tx, ty)
+    _push(vm, b, f2 * qt, tx, ty)
+    if dt > 0.0:
+        _push(xs, i, -fi * qt * dt, tx, ty)
+        _push(xm, a, f1 * qt * dt, tx, ty)
+        _push(xm, b, f2 * qt * dt, tx, ty)
+    return qt * slip - 0.5 * w * qt * qt
 
 
 def check_masses(ms: Array, mm: Array, slave: IntArray, n1: IntArray, n2: IntArray,
@@ -188,8 +221,8 @@ def check_masses(ms: Array, mm: Array, slave: IntArray, n1: IntArray, n2: IntArr
 
 def slide_line_apply(xs: Array, vs: Array, ms: Array, xm: Array, vm: Array, mm: Array,
                      slave: npt.ArrayLike, seg_nodes: npt.ArrayLike,
-                     segment: npt.ArrayLike, dt: float | None = None
-                     ) -> tuple[Array, BoolArray]:
+                     segment: npt.ArrayLike, dt: float | None = None,
+                     friction: float = 0.0) -> tuple[Array, BoolArray]:
     """Apply the slide-line correction (eq. 3) to indexed pairs, IN PLACE.
 
     Pairs may share slave points and master nodes: they are processed sequentially in the
@@ -218,6 +251,7 @@ def slide_line_apply(xs: Array, vs: Array, ms: Array, xm: Array, vm: Array, mm: 
             moved by dt times their velocity change, so positions and velocities stay
             consistent (a position jump alone compresses cells without work and creates
             energy); the overlap is then what it was at xⁿ. Energy: as without ``dt``.
+        friction: the pairs' Coulomb coefficient μ (:func:`slide_line_kernel`).
 
     Returns:
         ``(energy, approaching)``: (K,) kinetic energy removed by each pair, J (≥ 0, book it
@@ -240,7 +274,7 @@ def slide_line_apply(xs: Array, vs: Array, ms: Array, xm: Array, vm: Array, mm: 
     n1, n2 = seg_nodes[segment, 0], seg_nodes[segment, 1]
     check_masses(ms, mm, slave, n1, n2, xs, xm)
     status = slide_line_kernel((xs, vs, ms), (xm, vm, mm), (slave, seg_nodes, segment), energy,
-                               approaching, 0.0 if dt is None else float(dt))
+                               approaching, 0.0 if dt is None else float(dt), float(friction))
     if status != _OK:
         k = status
         raise ValueError(

@@ -133,7 +133,7 @@ def correct_particles(particles, R, hits, walls, nodes, surface, move, fe_nodes,
             return c, sl, sg, 0.0
     xm = xn if move else xn.copy()
     status = slide_line_kernel((xs, vs, ms), (xm, vn, mn), (np.arange(count), seg, sg),
-                               energy, np.zeros(count, dtype=np.bool_), 0.0)
+                               energy, np.zeros(count, dtype=np.bool_), 0.0, 0.0)
     if status != -1:
         return -2 - status, sl, sg, 0.0
     total = 0.0

@@ -218,34 +218,40 @@ def stable_step(mesh, active, rho, p, mat, trD, visc, f):  # pragma: no cover
 
 
 @kernel
-def predict(nodes, f, masses, steps, fixed_flat, walls, n_owned):  # pragma: no cover
+def predict(nodes, f, masses, steps, fixed_flat, walls, gravity, n_owned):  # pragma: no cover
     """The FE nodes' predictor, in place: ``nodes`` = (x, v, x_old, v_old); xⁿ and v^{n−½}
-    are kept in x_old, v_old; then v^{n+½} (:func:`predict_velocity`), the walls
-    (:func:`~fesph_fenicsx.contact.walls.wall_constraint`) and x^{n+1} = xⁿ + Δt v^{n+½}.
-    ``steps`` = (Δt, Δt̄). Returns the work the walls take out of the owned nodes, J."""
+    are kept in x_old, v_old; then v^{n+½} (:func:`predict_velocity`, with the body
+    acceleration ``gravity``), the walls (:func:`~fesph_fenicsx.contact.walls.
+    wall_constraint`) and x^{n+1} = xⁿ + Δt v^{n+½}. ``steps`` = (Δt, Δt̄). Returns what the
+    owned nodes book, J: the walls' work as (push, friction) and the work against gravity,
+    −Σ m g·(x^{n+1} − xⁿ)."""
     x, v, x_old, v_old = nodes
     dt, dt_avg = steps
     for i in range(x.shape[0]):  # (loops: a slice copy costs a microsecond more per call)
         x_old[i, 0], x_old[i, 1], v_old[i, 0], v_old[i, 1] = x[i, 0], x[i, 1], v[i, 0], v[i, 1]
-    predict_velocity(v_old, f, masses, dt_avg, fixed_flat, v)
-    work = wall_constraint(x, v_old, v, masses[0], _NO_REACH, n_owned, dt, walls)
+    predict_velocity(v_old, f, masses, dt_avg, fixed_flat, v, gravity)
+    pushed, rubbed = wall_constraint(x, v_old, v, masses[0], _NO_REACH, n_owned, dt, walls)
+    lifted = 0.0
     for i in range(x.shape[0]):
         x[i, 0] += dt * v[i, 0]
         x[i, 1] += dt * v[i, 1]
-    return work
+        if i < n_owned:
+            lifted -= masses[0][i] * dt * (gravity[0] * v[i, 0] + gravity[1] * v[i, 1])
+    return pushed, rubbed, lifted
 
 
 @kernel
-def predict_velocity(v_old, f, masses, dt_avg, fixed_flat, v):  # pragma: no cover
-    """v^{n+½} = v^{n−½} − Δt̄ M⁻¹ f into ``v``, ``masses`` = (mass, 1/mass, node active):
-    zero for the held components and the nodes outside the FE system (they stay where they
-    are, so the cells they leave never collapse)."""
+def predict_velocity(v_old, f, masses, dt_avg, fixed_flat, v, gravity):  # pragma: no cover
+    """v^{n+½} = v^{n−½} + Δt̄ (g − M⁻¹ f) into ``v``, ``masses`` = (mass, 1/mass, node
+    active): zero for the held components and the nodes outside the FE system (they stay
+    where they are, so the cells they leave never collapse)."""
     inv_mass, node_active = masses[1], masses[2]
+    gx, gy = dt_avg * gravity[0], dt_avg * gravity[1]
     for i in range(v.shape[0]):
         w = dt_avg * inv_mass[i]
         if node_active[i]:
-            v[i, 0] = v_old[i, 0] - w * f[i, 0]
-            v[i, 1] = v_old[i, 1] - w * f[i, 1]
+            v[i, 0] = v_old[i, 0] - w * f[i, 0] + gx
+            v[i, 1] = v_old[i, 1] - w * f[i, 1] + gy
         else:
             v[i, 0] = v[i, 1] = 0.0
     flat = v.reshape(-1)

@@ -43,11 +43,14 @@ class FEStage:
     def predict(self, dt: float, dt_avg: float) -> None:
         """v^{n+½} (held components and nodes outside the FE system at zero), the walls, and
         x^{n+1}, in place; xⁿ and v^{n−½} are kept in :attr:`x_old`, :attr:`v_old`. The walls'
-        work on the owned nodes is booked as ``contact``."""
-        fe = self.model.fe
-        self.model.ledger.fe["contact"] += kernels.predict(
+        work on the owned nodes is booked as ``contact`` and ``friction``, the work against
+        gravity as ``gravity``."""
+        model, fe = self.model, self.model.fe
+        booked = kernels.predict(
             (fe.x, fe.v, self.x_old, self.v_old), self.f, fe.masses, (float(dt), float(dt_avg)),
-            fe.fixed_flat, self.model.walls, fe.n_owned_nodes)
+            fe.fixed_flat, model.walls, model.gravity, fe.n_owned_nodes)
+        for term, value in zip(("contact", "friction", "gravity"), booked):
+            model.ledger.fe[term] += value
 
     def update(self, dt: float) -> None:
         """Collective. The cells' step (:func:`~fesph_fenicsx.fe.kernels.cell_update`); eroded

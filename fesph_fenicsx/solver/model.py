@@ -19,9 +19,10 @@ from .settings import Settings
 from .timers import StageTimers
 
 #: Energy terms booked on the FE side (rank-local: each rank books its own nodes and cells).
-FE_TERMS = ("contact", "eroded_kinetic", "eroded_internal", "body_contact")
+FE_TERMS = ("contact", "friction", "gravity", "eroded_kinetic", "eroded_internal",
+            "body_contact")
 #: Energy terms booked on the particle side (replicated: every rank books the same).
-PARTICLE_TERMS = ("particle_contact", "slide_line")
+PARTICLE_TERMS = ("particle_contact", "particle_friction", "particle_gravity", "slide_line")
 
 
 @dataclass
@@ -29,11 +30,14 @@ class Ledger:
     """What a run takes out of the bodies' kinetic and internal energy, booked by term.
 
     Attributes:
-        fe: J per term of :data:`FE_TERMS`: the walls' work on the nodes (``contact``),
-            the kinetic and internal energy of eroded cells, the slide lines between bodies.
+        fe: J per term of :data:`FE_TERMS`: the walls' work on the nodes (``contact``:
+            their push, ``friction``: sliding on them), the work against gravity (the nodes'
+            potential energy gained), the kinetic and internal energy of eroded cells, the
+            slide lines between bodies.
             Rank-local; :meth:`totals` sums over the ranks.
         particles: J per term of :data:`PARTICLE_TERMS`: the walls' work on the particles
-            and the slide lines between particles and FE surfaces (replicated).
+            (push, friction), the work against gravity, and the slide lines between
+            particles and FE surfaces (replicated).
         eroded_mass: kg, and eroded_momentum: kg m/s, of eroded cells (rank-local).
     """
 
@@ -84,6 +88,17 @@ class Model:
         self.walls = wall_arrays(scene.walls)
         self._walls0 = self.walls[0].copy()  # m, the points at t = 0
         self.walls_move = bool(np.any(self.walls[2]))
+        if self.mode == "axisymmetric" and settings.gravity[0] != 0.0:
+            raise ValueError(f"Settings: field 'gravity' {settings.gravity} m/s^2 has a radial "
+                             "component; an axisymmetric scene takes gravity along the axis "
+                             "only (g_x = 0)")
+        self.gravity = np.array(settings.gravity, dtype=np.float64)  # m/s²
+        names = set(scene.body_names.values())
+        for pair in settings.friction or {}:
+            unknown = [n for n in pair if n not in names]
+            if unknown:
+                raise ValueError(f"Settings: field 'friction' names {unknown[0]!r}, not a body "
+                                 f"of the scene (bodies: {', '.join(sorted(names))})")
         # m: a node this close to a wall or the axis is on it (the same on every rank).
         self.node_tol = 1e-6 * math.sqrt(self.comm.allreduce(
             float(self.fe.area0.min(initial=math.inf)), op=MPI.MIN))

@@ -42,6 +42,14 @@ class Settings:
         dt: a fixed time step, s (None: the CFL step of every step). A fixed step above
             the stable one (Courant number 1) at any step stops the run with a ValueError
             naming both, the time and the step.
+        gravity: a uniform body acceleration (g_x, g_y), m/s² (axisymmetric: along the axis
+            only, g_x = 0); its work is booked (``gravity``, ``particle_gravity``: the
+            change of the bodies' potential energy).
+        friction: Coulomb coefficients of the slide lines between FE bodies (methods fe
+            and coupled): {(slave body name, master body name): μ}; the first body's nodes
+            carry the friction on the second's segments (one way: name the smaller or
+            finer body first); pairs not named slide freely. (A wall's coefficient is the
+            wall's: ``RigidWall(friction=...)``.)
         sph: options of the SPH rate evaluation (kernel, viscosity, momentum form).
         h_factor: h₀ / (cell or lattice size), ALGORITHM.md §3.2 [choice] 1.2–1.5.
         lattice: method "sph" only: body index -> (n_x, n_y) particle counts on a regular
@@ -73,6 +81,8 @@ class Settings:
     dt_min_fraction: float = 1e-3
     max_energy_error: float | None = 0.15
     dt: float | None = None  # s
+    gravity: tuple[float, float] = (0.0, 0.0)  # m/s²
+    friction: dict | None = None
     sph: SPHOptions = dataclasses.field(default_factory=SPHOptions)
     h_factor: float = H_FACTOR
     lattice: dict | None = None
@@ -111,6 +121,22 @@ class Settings:
         if self.dt is not None and not (self.dt > 0 and math.isfinite(self.dt)):
             raise ValueError(f"Settings: field 'dt' must be > 0 s and finite, or None, got "
                              f"{self.dt!r}")
+        g = self.gravity
+        if (isinstance(g, (str, bytes)) or not hasattr(g, "__len__") or len(g) != 2
+                or not all(isinstance(c, numbers.Real) and not isinstance(c, bool)
+                           and math.isfinite(c) for c in g)):
+            raise ValueError(f"Settings: field 'gravity' must be two finite numbers (m/s^2), "
+                             f"got {g!r}")
+        object.__setattr__(self, "gravity", (float(g[0]), float(g[1])))
+        for pair, mu in (self.friction or {}).items():
+            if not (isinstance(pair, tuple) and len(pair) == 2
+                    and all(isinstance(n, str) for n in pair) and pair[0] != pair[1]):
+                raise ValueError("Settings: field 'friction' takes (body name, other body "
+                                 f"name) keys, got {pair!r}")
+            if isinstance(mu, bool) or not isinstance(mu, numbers.Real) or not (
+                    mu >= 0 and math.isfinite(mu)):
+                raise ValueError(f"Settings: field 'friction': the coefficient of {pair} must "
+                                 f"be a finite number >= 0, got {mu!r}")
         if self.max_steps < 1:
             raise ValueError(f"Settings: field 'max_steps' must be >= 1, got {self.max_steps!r}")
         if not (self.h_factor > 0 and math.isfinite(self.h_factor)):

@@ -62,14 +62,19 @@ class ParticleStage:
 
     def predict(self, dt: float, dt_avg: float) -> None:
         """v^{n+½}, the walls, x^{n+1} (rings reflected at the axis), in place; v^{n−½} kept
-        in :attr:`v_old`. The walls' work is booked as ``particle_contact``."""
+        in :attr:`v_old`. The walls' work is booked as ``particle_contact`` and
+        ``particle_friction``, the work against gravity as ``particle_gravity``."""
         model = self.model
         P = model.particles
         if self.a.shape[0] != P.n:
             self.a = np.zeros((P.n, 2))
-        self.v_old, work = integrate.predict(P.kin, self.a, model.particle_radius(), float(dt),
-                                             float(dt_avg), model.walls, self.axisymmetric)
-        model.ledger.particles["particle_contact"] += work
+        self.v_old, (pushed, rubbed), lifted = integrate.predict(
+            P.kin, self.a, model.particle_radius(), (float(dt), float(dt_avg)), model.walls,
+            model.gravity, self.axisymmetric)
+        booked = model.ledger.particles
+        booked["particle_contact"] += pushed
+        booked["particle_friction"] += rubbed
+        booked["particle_gravity"] += lifted
 
     def _evaluate(self, for_momentum: bool):
         """Collective. The rates at the particles' current state, with the ghosts of this

@@ -246,10 +246,11 @@ def test_indexed_equals_independent_and_shared_nodes_conserve():
 # --------------------------------------------------------------------------------------------
 # The rigid wall (contact.walls.wall_constraint: the predictor's constraint on v^{n+½})
 # --------------------------------------------------------------------------------------------
-def wall(point, normal):
+def wall(point, normal, friction: float = 0.0):
     """The ``walls`` argument of wall_constraint for one wall at rest (unit normal)."""
     n = np.asarray(normal, dtype=float)
-    return (np.array([point], dtype=float), np.array([n / np.hypot(*n)]), np.zeros((1, 2)))
+    return (np.array([point], dtype=float), np.array([n / np.hypot(*n)]), np.zeros((1, 2)),
+            np.array([friction]))
 
 
 def test_wall_is_infinite_mass_slide_line():
@@ -267,8 +268,9 @@ def test_wall_is_infinite_mass_slide_line():
     zero = np.zeros((K, 2))
     r = slide_line_correct(xs, p["vs"], p["ms"], x1, zero, np.inf, x2, zero, np.inf)
     v = p["vs"].copy()
-    work = wall_constraint(xs.copy(), p["vs"].copy(), v, p["ms"], np.zeros(0), K, 1e-8,
-                           wall((0.0, 0.0), (0.0, 1.0)))
+    work, rubbed = wall_constraint(xs.copy(), p["vs"].copy(), v, p["ms"], np.zeros(0), K,
+                                   1e-8, wall((0.0, 0.0), (0.0, 1.0)))
+    assert rubbed == 0.0
     approaching = p["vs"][:, 1] < 0.0
     assert approaching.any() and (~approaching).any()
     np.testing.assert_array_equal(r.approaching, approaching)
@@ -296,7 +298,9 @@ def test_wall_pushes_never_pulls(normal):
     v = vn[:, None] * nhat + vt[:, None] * t
     m = np.arange(1.0, 8.0)
     v_new = v.copy()
-    work = wall_constraint(x, v.copy(), v_new, m, np.zeros(0), 6, dt, wall(point, normal))
+    work, rubbed = wall_constraint(x, v.copy(), v_new, m, np.zeros(0), 6, dt,
+                                   wall(point, normal))
+    assert rubbed == 0.0
     vn_new, vt_new = v_new @ nhat, v_new @ t
     # Round-off: the velocities to a few ulps of |v|; the gap the wall reads from the
     # positions carries a few ulps of |x − p|, which −gap/Δt turns into a velocity.
@@ -319,6 +323,33 @@ def test_wall_pushes_never_pulls(normal):
     np.testing.assert_allclose(work, removed.sum() + slowed, rtol=vtol / 2.0)
     np.testing.assert_array_equal(x, point + d[:, None] * nhat
                                   + np.arange(7.0)[:, None] * t)  # positions untouched
+
+
+@pytest.mark.parametrize("normal", [(0.0, 1.0), (1.0, -2.0)])
+def test_wall_friction_is_coulomb(normal):
+    """With μ a point the wall pushes by Δvₙ loses min(μ Δvₙ, |v_t|) of its tangential
+    velocity (sliding: μ Δvₙ; sticking: all of it), a point it does not push keeps it; the
+    normal part is as without friction, and the friction work booked is the tangential
+    part of −Σ m Δv·(v_old + v_new)/2 (≥ 0 on a wall at rest)."""
+    mu, dt = 0.3, 1e-6
+    nhat = np.asarray(normal) / np.hypot(*normal)
+    t = np.array([-nhat[1], nhat[0]])
+    # on the wall: approaching and sliding fast, approaching and sliding slowly, leaving
+    vn = np.array([-10.0, -10.0, 5.0])
+    vt = np.array([8.0, -1.0, 4.0])
+    x = np.arange(3.0)[:, None] * t
+    v = vn[:, None] * nhat + vt[:, None] * t
+    m = np.array([1.0, 2.0, 3.0])
+    v_new = v.copy()
+    pushed, rubbed = wall_constraint(x, v.copy(), v_new, m, np.zeros(0), 3, dt,
+                                     wall((0.0, 0.0), normal, mu))
+    tol = 16 * EPS * np.abs(v).max()
+    np.testing.assert_allclose(v_new @ nhat, [0.0, 0.0, 5.0], atol=tol)
+    np.testing.assert_allclose(v_new @ t, [8.0 - mu * 10.0, 0.0, 4.0], atol=tol)
+    dv_t = (v_new - v) @ t
+    heat = -(m * dv_t * 0.5 * ((v + v_new) @ t)).sum()
+    assert rubbed == pytest.approx(heat, rel=1e-12) and rubbed > 0.0
+    assert pushed == pytest.approx(0.5 * (m[:2] * vn[:2] ** 2).sum(), rel=1e-12)
 
 
 # --------------------------------------------------------------------------------------------
