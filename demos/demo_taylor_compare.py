@@ -1,3 +1,12 @@
+# ---
+# jupyter:
+#   jupytext:
+#     text_representation:
+#       extension: .py
+#       format_name: light
+#       format_version: '1.5'
+# ---
+
 # # Taylor impact, three methods side by side (the paper's Figs. 7–8 layout)
 #
 # The same scene as `demo_taylor_impact.py` run with `fe`, `sph` (the paper's 10 × 63
@@ -7,58 +16,50 @@
 # Run: `python3 demos/demo_taylor_compare.py --time 40e-6` (also under `mpirun`).
 
 # +
-from __future__ import annotations
-
 import argparse
 import json
 from pathlib import Path
 
 from mpi4py import MPI
 
-from fesph_fenicsx import Settings, Simulation, cli
-from fesph_fenicsx.cases import TAYLOR_L0, taylor_scene
-from fesph_fenicsx.measures import gather_boundary_edges, taylor_measures
+from fesph_fenicsx import cli, runs
 from fesph_fenicsx.output import check_writable, save_comparison_png
 
 # -
+
 # ## Parameters (SI units)
 
-# +
 t_compare = 40e-6  # s, the paper's later figure time
 methods = ("fe", "sph", "coupled")
 out = Path("out_taylor_compare")
-# -
-
-
-def main(argv=None) -> dict:
+if __name__ == "__main__" and not cli.in_notebook():  # a script: the command line sets them
     p = argparse.ArgumentParser(description="fe / sph / coupled Taylor impact side by side")
-    p.add_argument("--time", type=cli.end_time, default=t_compare, help="s")
+    p.add_argument("--time", type=cli.end_time, default=t_compare,
+                   help="s, the time of the comparison (default 40e-6)")
     p.add_argument("--out", type=Path, default=out, help="output folder")
-    args = cli.parse(p, argv)
-    comm = MPI.COMM_WORLD
-    cli.quiet_console(comm)
-    out_dir = check_writable(comm, args.out)  # fails now, not after the runs
+    args = cli.parse(p)
+    t_compare, out = args.time, args.out
 
-    panels, table = [], {}
-    for method in methods:
-        lattice = {0: (10, 63)} if method == "sph" else None
-        sim = Simulation(taylor_scene(comm, 1),
-                         Settings(method=method, end_time=args.time, rest_fraction=None,
-                                  lattice=lattice))
-        sim.run()
-        P = sim.particles
-        m = taylor_measures(gather_boundary_edges(sim.fe), 0.0, TAYLOR_L0,
-                            points=P.x if P.n else None,
-                            point_radius=float(sim.particle_radius().mean()) if P.n else 0.0)
-        table[method] = {"L_mm": 1e3 * m["L"], "D_mm": 1e3 * m["D"], "W_mm": 1e3 * m["W"],
-                         "n_particles": P.n, "energy_error": sim.energy_error()}
-        panels.append((f"{method}, t = {sim.t * 1e6:.0f} us", sim.fe, sim.output_particles()))
-    save_comparison_png(out_dir / f"comparison_{args.time * 1e6:.0f}us.png", panels)
-    if comm.rank == 0:
-        (out_dir / "compare.json").write_text(json.dumps(table, indent=2))
-        print(json.dumps(table, indent=2))
-    return table
+# ## The three runs
+#
+# Each method's run of the same bar to the same time, its Table 1 measures from the
+# deformed outline and a snapshot for the panels.
 
+comm = MPI.COMM_WORLD
+cli.quiet_console(comm)
+out_dir = check_writable(comm, out)  # fails now, not after the runs
+panels, table = [], {}
+for method in methods:
+    sim = runs.taylor_simulation(comm, method, end_time=t_compare, rest_fraction=None)
+    record = runs.drive(sim, runs.Outputs(out_dir, paraview=None, quiet=True,
+                                          history=f"history_{method}.csv"))
+    m = runs.taylor_summary(record, {})
+    table[method] = {k: m[k] for k in ("L_mm", "D_mm", "W_mm", "n_particles", "energy_error")}
+    panels.append((f"{method}, t = {sim.t * 1e6:.0f} us", sim.fe, sim.output_particles()))
 
-if __name__ == "__main__":
-    main()
+# ## The panels and the table
+
+save_comparison_png(out_dir / f"comparison_{t_compare * 1e6:.0f}us.png", panels)
+if comm.rank == 0:
+    (out_dir / "compare.json").write_text(json.dumps(table, indent=2))
+    print(json.dumps(table, indent=2))

@@ -1,5 +1,6 @@
-"""Command-line helpers shared by the demos: a quiet console, checked numbers with units,
-negative numbers that parse, and the exit status of a run.
+"""The ``fesph`` command (also ``python -m fesph_fenicsx``) and what the demos share with
+it: a quiet console, checked numbers with units, negative numbers that parse, the options of
+a run and the exit status it ends with.
 
 argparse reads ``--end-time -1e-6`` as two options ("expected one argument"), so
 :func:`parse` joins an option and a negative number that follows it (``--end-time=-1e-6``)
@@ -14,6 +15,7 @@ import math
 import re
 import signal
 import sys
+from pathlib import Path
 
 #: Simulated times above this are refused by :func:`end_time`: impact runs last µs to ms,
 #: so a larger value is a time meant in µs (``--end-time 150``).
@@ -95,3 +97,331 @@ def exit_status(status: str, signum: int = 0) -> int:
     if status == "interrupted":
         return 128 + (signum or signal.SIGINT)
     return {"unstable": 2, "max_steps": 3}.get(status, 1)
+
+
+# -- the fesph command ----------------------------------------------------------------------------
+#: The paper's cases by command-line name, and the case names of :mod:`~fesph_fenicsx.runs`.
+CASES = {"taylor": None, "rod-plate": "plate", "half-space": "half_space"}
+
+DESCRIPTION = """\
+fesph_fenicsx: coupled FE-SPH explicit dynamics for high-velocity impact (Wang, Wang & Bian
+2007) on FEniCSx. Units are SI throughout: m, s, m/s, kg, Pa.
+
+commands:
+  run TARGET ...   run a paper case (taylor, rod-plate, half-space), a scene file (SCENE.py,
+                   defining scene(comm) -> fesph_fenicsx.Scene) or a gmsh mesh (MESH.geo or
+                   MESH.msh with physical groups; its bodies from --body)
+  materials        list the material presets (--body NAME=MATERIAL:VX,VY takes their names)
+  warm-up          compile and cache every kernel (set-up does it)
+
+Every run writes OUT/summary.json, history.csv, figures and a ParaView series
+(fe.xdmf, particles.xdmf); the exit status is 0 when the run reached its end (end time
+or rest), 2 when it stopped unstable, 3 at the step limit, 128 + N on signal N."""
+
+EXAMPLES = """\
+examples:
+  fesph run taylor --method coupled --out out_taylor
+  fesph run taylor --method sph --velocity 500 --end-time 60e-6
+  fesph run rod-plate --method fe coupled --cell-size 1e-3
+  fesph run half-space --velocity 8000 --times 5e-6 10e-6
+  fesph run MESH.geo --body bar=steel:0,-300 --boundary axis=axis --wall 0,0:0,1
+  mpirun -n 2 fesph run taylor --quiet"""
+
+
+def run_parser(prog: str = "fesph run") -> argparse.ArgumentParser:
+    """The options of ``fesph run`` (the demos take the same)."""
+    p = argparse.ArgumentParser(prog=prog, description=DESCRIPTION.split("\n\n")[0],
+                                epilog=EXAMPLES,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("target", help="taylor | rod-plate | half-space | SCENE.py | MESH.geo | "
+                   "MESH.msh")
+    p.add_argument("--method", nargs="+", choices=["fe", "sph", "coupled"],
+                   help="fe (erosion), sph or coupled (default: coupled; for the rod cases "
+                   "the paper's methods, several allowed)")
+    p.add_argument("--velocity", type=positive("m/s"), metavar="V",
+                   help="impact speed, m/s (default: "
+                   "the case's: taylor 221, rod-plate 1500, half-space 4000)")
+    p.add_argument("--end-time", type=end_time, metavar="T",
+                   help="simulated time to stop at, s (default: "
+                   "taylor 150e-6 or at rest, rods their last figure time, meshes 50e-6)")
+    p.add_argument("--resolution", metavar="N",
+                   type=positive("refinement of 7 x 47 quads", integer=True),
+                   help="taylor: refinement of the paper's 7 x 47 quads, 1 (default 1: 658 "
+                   "triangles of 0.54 mm)")
+    p.add_argument("--cell-size", type=positive("m"), metavar="H",
+                   help="rods: cell (or particle) size, m "
+                   "(default: the paper's per method)")
+    p.add_argument("--cfl", type=positive("Courant number"), metavar="C", default=0.5,
+                   help="Courant number, 1 (default 0.5)")
+    p.add_argument("--out", metavar="DIR",
+                   help="output folder (default: out_taylor_impact, out_rod_plate, "
+                   "out_rod_half_space, out_<file name>)")
+    p.add_argument("--paraview", type=int, metavar="N",
+                   help="ParaView frames over the end time (0: "
+                   "none; default 25, rods 10), plus t = 0 and the end of the run")
+    p.add_argument("--paraview-every", type=end_time, metavar="DT",
+                   help="s of simulated time between ParaView frames (instead of --paraview)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar, summary or tables")
+    p.add_argument("--checkpoint-every", type=end_time, metavar="DT",
+                   help="s of simulated time between checkpoints (OUT/checkpoints/)")
+    p.add_argument("--restart", type=Path, metavar="PATH", help="paper cases: continue the "
+                   "run saved in this checkpoint (pass the scene's options again)")
+    p.add_argument("--times", type=end_time, nargs="+", metavar="T",
+                   help="rods: figure times, s (default: the paper's); the runs end at the last")
+    p.add_argument("--sph-energy", choices=["pairwise", "constitutive"],
+                   help="rods: Settings.sph_energy (default constitutive)")
+    p.add_argument("--diagonal", choices=["alternate", "right"], help="taylor: how each "
+                   "quad is split into two triangles (default alternate)")
+    p.add_argument("--no-rest-stop", action="store_true",
+                   help="taylor: run to --end-time even when the bar is at rest")
+    p.add_argument("--particles-per-cell", action="store_true", help="taylor, method sph: "
+                   "one particle per cell instead of the 10 x 63 lattice")
+    p.add_argument("--body", action="append", type=body_option, metavar="NAME=MATERIAL:VX,VY",
+                   help="meshes: the cell group NAME is a body of the preset MATERIAL "
+                   "(fesph materials) with initial velocity VX,VY m/s (':VX,VY' optional)")
+    p.add_argument("--boundary", action="append", type=pair_option, metavar="NAME=KIND",
+                   help="meshes: the facet group NAME holds axis, roller_x, roller_y or fixed")
+    p.add_argument("--wall", action="append", type=wall_option, metavar="PX,PY:NX,NY[:MU]",
+                   help="meshes: a rigid wall through the point PX,PY m with normal NX,NY "
+                   "(into the allowed side) and Coulomb friction MU (default 0)")
+    p.add_argument("--mode", choices=["axisymmetric", "plane_strain"],
+                   help="meshes: x[0] = r, x[1] = z (default) or plane strain")
+    p.add_argument("--gravity", type=vector_option("m/s^2"), metavar="GX,GY",
+                   help="meshes: body acceleration, m/s^2 (default 0,0)")
+    return p
+
+
+def numbers_option(text: str, count: int, unit: str, what: str) -> tuple[float, ...]:
+    """``count`` comma-separated finite numbers, or an ArgumentTypeError naming ``what``."""
+    try:
+        values = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != count or not all(math.isfinite(x) for x in values):
+        raise argparse.ArgumentTypeError(f"{what}: expected {count} comma-separated numbers "
+                                         f"({unit}), got {text!r}")
+    return values
+
+
+def vector_option(unit: str):
+    """An argparse type: two comma-separated finite numbers in ``unit``."""
+
+    def convert(text: str) -> tuple[float, float]:
+        return numbers_option(text, 2, unit, "vector")
+
+    convert.__name__ = "vector"
+    return convert
+
+
+def pair_option(text: str) -> tuple[str, str]:
+    """An argparse type: NAME=VALUE."""
+    name, sep, value = text.partition("=")
+    if not sep or not name or not value:
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE, got {text!r}")
+    return name, value
+
+
+def body_option(text: str) -> tuple[str, object]:
+    """An argparse type: NAME=MATERIAL[:VX,VY] -> (NAME, Body)."""
+    from .materials import PRESETS
+    from .scene import Body
+
+    name, spec = pair_option(text)
+    material, _, velocity = spec.partition(":")
+    if material not in PRESETS:
+        raise argparse.ArgumentTypeError(f"body {name!r}: unknown material {material!r} "
+                                         f"(presets: {', '.join(sorted(PRESETS))})")
+    v = numbers_option(velocity, 2, "m/s", f"body {name!r} velocity") if velocity else (0, 0)
+    return name, Body(PRESETS[material], v)
+
+
+def wall_option(text: str):
+    """An argparse type: PX,PY:NX,NY[:MU] -> RigidWall."""
+    from .scene import RigidWall
+
+    parts = text.split(":")
+    if len(parts) not in (2, 3):
+        raise argparse.ArgumentTypeError(f"wall: expected PX,PY:NX,NY[:MU], got {text!r}")
+    point = numbers_option(parts[0], 2, "m", "wall point")
+    normal = numbers_option(parts[1], 2, "1", "wall normal")
+    mu = numbers_option(parts[2], 1, "1", "wall friction")[0] if len(parts) == 3 else 0.0
+    try:
+        return RigidWall(point, normal, friction=mu)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err))
+
+
+#: Options that only some targets take: option -> the targets' kinds.
+_ONLY = {"resolution": {"taylor"}, "diagonal": {"taylor"}, "no_rest_stop": {"taylor"},
+         "particles_per_cell": {"taylor"}, "cell_size": {"rod"}, "times": {"rod"},
+         "sph_energy": {"rod"}, "restart": {"taylor", "rod"}, "velocity": {"taylor", "rod"},
+         "body": {"mesh"}, "boundary": {"mesh"}, "wall": {"mesh"}, "mode": {"mesh"},
+         "gravity": {"mesh", "scene"}}
+
+
+def target_kind(target: str) -> str:
+    """"taylor", "rod", "scene" (a .py file) or "mesh" (.geo/.msh)."""
+    if target in CASES:
+        return "taylor" if target == "taylor" else "rod"
+    suffix = Path(target).suffix
+    if suffix == ".py":
+        return "scene"
+    if suffix in (".geo", ".msh"):
+        return "mesh"
+    raise ValueError(f"target {target!r}: expected one of {', '.join(CASES)}, a scene file "
+                     "(.py) or a gmsh mesh (.geo, .msh)")
+
+
+def arguments(argv=None, prog: str = "fesph run") -> argparse.Namespace:
+    """Parse ``fesph run`` arguments; an option the target does not take is an error."""
+    p = run_parser(prog)
+    args = parse(p, argv)
+    try:
+        kind = target_kind(args.target)
+    except ValueError as err:
+        p.error(str(err))
+    for name, kinds in _ONLY.items():
+        if getattr(args, name) not in (None, False) and kind not in kinds:
+            p.error(f"argument --{name.replace('_', '-')}: not for {args.target!r} (only "
+                    f"for {' / '.join(sorted(kinds))} targets)")
+    if args.method and len(args.method) > 1 and kind != "rod":
+        p.error(f"argument --method: one method for {args.target!r}, got {args.method}")
+    if args.paraview is not None and args.paraview < 0:
+        p.error(f"argument --paraview: must be >= 0, got {args.paraview}")
+    if kind == "mesh" and not args.body:
+        p.error(f"{args.target}: name its bodies: --body NAME=MATERIAL:VX,VY (fesph materials)")
+    args.kind = kind
+    return args
+
+
+def output_options(args: argparse.Namespace) -> dict:
+    """The output keywords of :func:`~fesph_fenicsx.runs.taylor`, :func:`~fesph_fenicsx.
+    runs.rod_target` and :func:`~fesph_fenicsx.runs.scene_run` from ``fesph run``'s
+    arguments (the defaults of those functions where an option is not given)."""
+    options = {"quiet": args.quiet, "checkpoint_every": args.checkpoint_every}
+    if args.out is not None:
+        options["out"] = args.out
+    if args.paraview is not None:
+        options["paraview"] = args.paraview
+    if args.paraview_every is not None and args.kind != "rod":
+        options["paraview_every"] = args.paraview_every
+    return options
+
+
+def case_options(args: argparse.Namespace) -> dict:
+    """The scene and run keywords of :func:`~fesph_fenicsx.runs.taylor_simulation` (taylor)
+    or :func:`~fesph_fenicsx.runs.rod_target` (rods) from ``fesph run``'s arguments."""
+    given = {"velocity": args.velocity, "restart": args.restart, "cfl": args.cfl}
+    if args.kind == "taylor":
+        given.update(method=args.method[0] if args.method else None, end_time=args.end_time,
+                     resolution=args.resolution, diagonal=args.diagonal,
+                     rest_fraction=None if args.no_rest_stop else 0.01,
+                     particles_per_cell=args.particles_per_cell)
+    else:
+        if args.end_time is not None:
+            raise SystemExit("fesph run: the rod cases end at their last figure time: give "
+                             "--times, not --end-time")
+        given.update(case=CASES[args.target], methods=args.method, times=args.times,
+                     cell_size=args.cell_size, sph_energy=args.sph_energy)
+    options = {k: v for k, v in given.items() if v is not None}
+    if args.kind == "taylor":
+        options["rest_fraction"] = given["rest_fraction"]  # (None: no rest stop)
+    return options
+
+
+def in_notebook() -> bool:
+    """Whether this runs in an IPython kernel (a demo opened as a notebook: its
+    ``__name__`` is "__main__" too, and its command line is the kernel's)."""
+    return "ipykernel" in sys.modules
+
+
+def demo_arguments(target: str, prog: str) -> argparse.Namespace | None:
+    """A demo run as a script: its command line, the options of ``fesph run TARGET``. None
+    in a notebook (:func:`in_notebook`), where the demo's own values stand."""
+    if in_notebook():
+        return None
+    return arguments([target, *sys.argv[1:]], prog=prog)
+
+
+def run(args: argparse.Namespace, comm) -> dict:
+    """Collective. The run ``args`` (from :func:`arguments`) asks for; returns its summary."""
+    from . import runs
+
+    quiet_console(comm)
+    if args.kind == "taylor":
+        return runs.taylor(comm, **output_options(args), **case_options(args))
+    if args.kind == "rod":
+        return runs.rod_target(comm, **output_options(args), **case_options(args))
+    from .solver import Settings
+
+    scene = scene_from(args, comm)
+    settings = Settings(method=args.method[0] if args.method else "coupled",
+                        end_time=args.end_time or 50e-6, cfl=args.cfl, rest_fraction=None,
+                        gravity=args.gravity or (0.0, 0.0))
+    outputs = {"out": f"out_{Path(args.target).stem}", **output_options(args)}
+    return runs.scene_run(scene, settings, target=str(args.target), **outputs)
+
+
+def scene_from(args: argparse.Namespace, comm):
+    """Collective. The scene of a scene file (its ``scene(comm)``) or of a gmsh mesh with the
+    bodies, boundaries and walls of the options."""
+    from .scene import Scene
+
+    path = Path(args.target)
+    if args.kind == "mesh":
+        return Scene.from_file(path, comm, bodies=dict(args.body),
+                               boundaries=dict(args.boundary or ()),
+                               mode=args.mode or "axisymmetric", walls=tuple(args.wall or ()))
+    import runpy
+
+    if not path.is_file():
+        raise FileNotFoundError(f"scene file {str(path)!r} does not exist")
+    make = runpy.run_path(str(path), run_name="fesph_scene").get("scene")
+    if not callable(make):
+        raise ValueError(f"scene file {str(path)!r} defines no function scene(comm)")
+    scene = make(comm)
+    if not isinstance(scene, Scene):
+        raise ValueError(f"scene file {str(path)!r}: scene(comm) returned {type(scene).__name__}"
+                         ", not a fesph_fenicsx.Scene")
+    return scene
+
+
+def main(argv=None) -> int:
+    """The ``fesph`` command. Returns its exit status (:func:`exit_status` for a run)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    top = argparse.ArgumentParser(prog="fesph", description=DESCRIPTION, epilog=EXAMPLES,
+                                  formatter_class=argparse.RawDescriptionHelpFormatter)
+    top.add_argument("command", choices=["run", "materials", "warm-up"])
+    if not argv or argv[0] not in ("run", "materials", "warm-up"):
+        top.parse_args(argv[:1])  # --help, or an unknown command: argparse's message
+        return 2
+    command, rest = argv[0], argv[1:]
+    from mpi4py import MPI
+
+    comm = MPI.COMM_WORLD
+    if command == "materials":
+        return _materials(rest, comm)
+    if command == "warm-up":
+        from .warmup import warm_up
+
+        warm = argparse.ArgumentParser(prog="fesph warm-up",
+                                       description="compile and cache every kernel")
+        warm.add_argument("--quiet", action="store_true", help="print nothing")
+        quiet_console(comm, notice=False)
+        warm_up(comm, quiet=warm.parse_args(rest).quiet)
+        return 0
+    summary = run(arguments(rest), comm)
+    return exit_status(summary["status"], summary["signal"] or 0)
+
+
+def _materials(argv, comm) -> int:
+    """``fesph materials``: the presets with their main parameters."""
+    from .materials import PRESETS
+
+    argparse.ArgumentParser(prog="fesph materials",
+                            description="list the material presets").parse_args(argv)
+    if comm.rank == 0:
+        print(f"{'name':16s} {'rho0 kg/m^3':>12s} {'c0 m/s':>8s} {'G GPa':>7s} {'Y0 MPa':>7s}")
+        for name, m in sorted(PRESETS.items()):
+            print(f"{name:16s} {m.rho0:12.0f} {m.c0:8.0f} {m.G / 1e9:7.1f} {m.Y0 / 1e6:7.0f}")
+    return 0

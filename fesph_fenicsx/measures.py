@@ -6,6 +6,8 @@ from all ranks; particles (when present) add their own outline points.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import numpy.typing as npt
 
@@ -125,3 +127,18 @@ def rod_target_measures(sim, rod_body: int = 0, target_top: float = 0.0) -> dict
                                                    op=MPI.MIN))
     return {"tip_z": tip, "rear_z": rear, "rod_length": rear - tip,
             "penetration": target_top - tip, "tip_velocity": v_tip, "rear_velocity": v_rear}
+
+
+def taylor_history(sim) -> dict[str, float]:
+    """Collective. The Taylor bar's length (its highest node, m) and the axial velocity of
+    that node (m/s; the rear face's), for a run's history."""
+    from mpi4py import MPI
+
+    fe = sim.fe
+    z = fe.x[fe.node_active, 1]
+    zmax_local = float(z.max()) if z.size else -math.inf
+    zmax = sim.comm.allreduce(zmax_local, op=MPI.MAX)
+    mine = bool(z.size) and zmax_local == zmax
+    vz = float(fe.v[fe.node_active][z.argmax(), 1]) if mine else 0.0
+    have = sim.comm.allreduce(int(mine))
+    return {"bar_length": zmax, "tip_velocity": sim.comm.allreduce(vz) / max(have, 1)}

@@ -16,11 +16,11 @@ discretisation in the right colours).
 from __future__ import annotations
 
 import csv
-import importlib.util
 import json
 import math
 import os
 import re
+import runpy
 import shutil
 import signal
 import subprocess
@@ -32,6 +32,7 @@ import numpy as np
 import pytest
 from mpi4py import MPI
 
+from fesph_fenicsx import cli
 from fesph_fenicsx.output import FE_COLORS, PARTICLE_COLORS, read_series
 
 COMM = MPI.COMM_WORLD
@@ -41,7 +42,7 @@ DEMO = DEMOS / "demo_taylor_impact.py"
 MPIRUN = shutil.which("mpirun")
 
 END_TIME = 3e-6  # s: ~70 steps, the impact wave has run ~18 mm up the bar
-SHORT = ["--end-time", repr(END_TIME), "--paraview", "2", "--quiet"]
+SHORT = ["--end-time", repr(END_TIME), "--paraview", "2"]  # (no tty: no progress bar)
 SUMMARY_KEYS = ("method", "L_mm", "D_mm", "W_mm", "n_cells", "n_particles", "steps",
                 "end_time_s", "wall_time_s", "compile_time_s", "energy_error")
 HISTORY_COLUMNS = ("time", "dt", "step", "active_cells", "particles", "kinetic", "internal",
@@ -79,12 +80,26 @@ def run_demo(prefix: list[str], out: Path, *extra: str, timeout: float = 300.0
                           timeout=timeout)
 
 
-def load_demo(name: str):
-    """The module of demos/<name>.py (its ``main`` runs the demo in-process)."""
-    spec = importlib.util.spec_from_file_location(name, DEMOS / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def fesph(argv: list[str]) -> dict:
+    """``fesph run ARGV`` in-process (collective under an outer mpirun): its summary."""
+    return cli.run(cli.arguments(argv), COMM)
+
+
+def run_demo_here(name: str, argv: list[str], out: Path, result: str = "summary.json"
+                  ) -> tuple[dict, int | None]:
+    """demos/<name>.py in-process as a script with the command line ``argv`` (collective
+    under an outer mpirun): the JSON file ``result`` it wrote into ``out`` and its exit
+    code (None if it did not call sys.exit)."""
+    path, saved, code = DEMOS / f"{name}.py", sys.argv, None
+    sys.argv = [str(path), *argv, "--out", str(out)]
+    try:
+        runpy.run_path(str(path), run_name="__main__")
+    except SystemExit as stop:
+        code = stop.code
+    finally:
+        sys.argv = saved
+    COMM.barrier()  # rank 0 has written its files
+    return json.loads((out / result).read_text()), code
 
 
 def has_color(img: np.ndarray, color: str) -> np.ndarray:
@@ -368,8 +383,7 @@ def test_demo_far_past_the_paper_speed(tmp_path, case):
         code = proc.returncode
     else:
         out = Path(COMM.bcast(str(tmp_path), root=0)) / "out"
-        summary = load_demo("demo_taylor_impact").main([*args, "--paraview", "0", "--out",
-                                                        str(out)])
+        summary = fesph(["taylor", *args, "--paraview", "0", "--out", str(out)])
         code = None
     if summary["status"] == "unstable":
         assert "run stopped at t = " in summary["stopped"], summary
@@ -382,11 +396,10 @@ def test_demo_far_past_the_paper_speed(tmp_path, case):
 
 @pytest.mark.skipif(COMM.size == 1, reason="the serial suite runs the demo as subprocesses")
 def test_demo_in_process(tmp_path):
-    """Collective: the demo's main() on every rank of the outer mpirun."""
+    """Collective: the demo as a script on every rank of the outer mpirun."""
     out = Path(COMM.bcast(str(tmp_path), root=0)) / "out"
-    summary = load_demo("demo_taylor_impact").main([*SHORT, "--out", str(out)])
-    assert summary["ranks"] == COMM.size
-    COMM.barrier()  # rank 0 has written summary.json and history.csv
+    summary, code = run_demo_here("demo_taylor_impact", SHORT, out)
+    assert summary["ranks"] == COMM.size and code == 0
     if COMM.rank == 0:
         check_run(out, ranks=COMM.size)
 
@@ -400,7 +413,7 @@ def test_demo_in_process_unwritable_out(tmp_path):
     COMM.barrier()
     out = blocker / "out"
     with pytest.raises(OSError, match="not writable") as err:
-        load_demo("demo_taylor_impact").main([*SHORT, "--out", str(out)])
+        run_demo_here("demo_taylor_impact", SHORT, out)
     assert str(out) in str(err.value)
 
 
@@ -411,12 +424,11 @@ def test_compare_demo(tmp_path):
     fe and coupled panels, the particle colour in the sph and coupled panels — and a
     compare.json with each method's measures (sph: the paper's 630 particles)."""
     out = Path(COMM.bcast(str(tmp_path), root=0))
-    table = load_demo("demo_taylor_compare").main(["--time", "3e-6", "--out", str(out)])
+    table, _ = run_demo_here("demo_taylor_compare", ["--time", "3e-6"], out, "compare.json")
     if COMM.rank != 0:
         return
     assert set(table) == {"fe", "sph", "coupled"}
     assert table["fe"]["n_particles"] == 0 and table["sph"]["n_particles"] == 630
-    assert json.loads((out / "compare.json").read_text()) == table
     for m in table.values():  # 3 µs in, every method has shortened the bar a little
         assert 20.0 < m["L_mm"] < L0_MM
     thirds = np.array_split(read_png(out / "comparison_3us.png"), 3, axis=1)
@@ -433,7 +445,7 @@ def test_compare_demo(tmp_path):
 #: The plate case: fe, sph and coupled at 2.5 mm cells (128 triangles / 64 particles) to
 #: 4 µs, seconds, not the paper's resolution.
 ROD_TIMES = (2e-6, 4e-6)
-ROD_ARGS = ["--case", "plate", "--cell-size", "2.5e-3", "--times", *map(repr, ROD_TIMES),
+ROD_ARGS = ["rod-plate", "--cell-size", "2.5e-3", "--times", *map(repr, ROD_TIMES),
             "--quiet"]
 ROD_HISTORY_COLUMNS = ("time", "kinetic", "total", "momentum_y", "tip_z", "rear_z",
                        "rod_length", "penetration", "tip_velocity")
@@ -442,7 +454,7 @@ ROD_HISTORY_COLUMNS = ("time", "kinetic", "total", "momentum_y", "tip_z", "rear_
 @pytest.fixture(scope="module")
 def plate_run(tmp_path_factory):
     out = Path(COMM.bcast(str(tmp_path_factory.mktemp("rod_plate")), root=0))
-    summary = load_demo("demo_rod_target").main([*ROD_ARGS, "--out", str(out)])
+    summary = fesph([*ROD_ARGS, "--out", str(out)])
     COMM.barrier()  # rank 0 has written the files
     return out, summary
 
@@ -539,9 +551,8 @@ def test_rod_half_space_case_runs(tmp_path):
     coarse and 1 µs: cells converted to particles near the impact point, the rod went in,
     energy within 2 %."""
     out = Path(COMM.bcast(str(tmp_path), root=0))
-    summary = load_demo("demo_rod_target").main(["--case", "half_space", "--methods",
-                                                 "coupled", "--cell-size", "2e-3", "--times",
-                                                 "1e-6", "--quiet", "--out", str(out)])
+    summary = fesph(["half-space", "--method", "coupled", "--cell-size", "2e-3", "--times",
+                     "1e-6", "--quiet", "--out", str(out)])
     r = summary["methods"]["coupled"]
     assert_times(r)
     assert r["at"]["1us"]["penetration"] > 0.0
@@ -555,13 +566,12 @@ def test_rod_demo_restarted_from_a_checkpoint(tmp_path):
     the steps, the end and the energy error are the same bits (in-process on every rank:
     serially, and on 2 ranks under the parallel suite)."""
     base = Path(COMM.bcast(str(tmp_path), root=0))
-    args = [*ROD_ARGS, "--methods", "coupled", "--paraview", "0"]
-    demo = load_demo("demo_rod_target")
-    first = demo.main([*args, "--checkpoint-every", "1.5e-6", "--out", str(base / "a")])
+    args = [*ROD_ARGS, "--method", "coupled", "--paraview", "0"]
+    first = fesph([*args, "--checkpoint-every", "1.5e-6", "--out", str(base / "a")])
     saved = sorted((base / "a" / "checkpoints").glob("coupled_*.pkl"))
     assert len(saved) == 2, saved  # at 1.5 and 3 µs
-    again = demo.main([*ROD_ARGS, "--paraview", "0", "--restart", str(saved[1]), "--out",
-                       str(base / "b")])
+    again = fesph([*ROD_ARGS, "--paraview", "0", "--restart", str(saved[1]), "--out",
+                   str(base / "b")])
     a, b = first["methods"]["coupled"], again["methods"]["coupled"]
     assert b["restart"] == str(saved[1]) and list(again["methods"]) == ["coupled"]
     assert list(b["at"]) == ["4us"] and b["at"]["4us"] == a["at"]["4us"]
