@@ -35,13 +35,11 @@ class BodyContact:
         self._surface = None
         self._candidates: dict[tuple[int, int], VerletPairs] = {}
         self.pairs_corrected = 0
-        index = {model.scene.body_names[t]: k for k, t in enumerate(fe.body_tags)}
         # (slave body, master body) -> μ: friction acts in the pass with the first named
         # body's nodes on the second's segments (one way, as LS-DYNA's slave side). Both
         # passes with μ stop a sliding block 7 % short: the second pass's normal impulses
         # are corrections of the first's, not load (tests/physics/test_friction.py).
-        self._friction = {(index[a], index[b]): mu
-                          for (a, b), mu in (model.settings.friction or {}).items()}
+        self._friction = model.friction
 
     def _surface_now(self):
         """Collective. (global ids, passes, exchange), kept while the numbers of active and

@@ -119,11 +119,11 @@ def _pair_frame(xm, a, b, px, py):  # pragma: no cover
 
 
 @kernel
-def slide_line_kernel(slaves, masters, pairs, energy, approaching, dt,
-                      friction):  # pragma: no cover
+def slide_line_kernel(slaves, masters, pairs, energy, approaching, dt):  # pragma: no cover
     """Sequential Gauss–Seidel pass over the pairs, in place (see :func:`slide_line_apply`):
     ``slaves`` = (xs, vs, ms), ``masters`` = (xm, vm, mm), ``pairs`` = (slave, seg_nodes,
-    segment); ``energy`` and ``approaching`` of each pair are written.
+    segment, friction coefficient μ); ``energy`` and ``approaching`` of each pair are
+    written.
 
     Each pair: J = g/w with the approach rate g = (1 − ξ)v₁ + ξv₂ − v_i (normal components)
     and w = 1/m_i + (1 − ξ)²/m₁ + ξ²/m₂ (a zero weight drops its term, 1/∞ = 0), applied if
@@ -133,7 +133,7 @@ def slide_line_kernel(slaves, masters, pairs, energy, approaching, dt,
     velocity change, so that the overlap stops growing (an overlap already there at xⁿ, a
     surface newly exposed by erosion, is left, not pushed out in one step).
 
-    With ``friction`` μ > 0 a pair that got the normal impulse J also gets a tangential one,
+    With μ > 0 a pair that got the normal impulse J also gets a tangential one,
     J_t = min(μJ, |s|/w) against the slip s = v_i·t − ((1 − ξ)v₁ + ξv₂)·t (t = (−n_y, n_x)),
     shared as J is (momentum conserved); its energy, J_t|s| − ½wJ_t² ≥ 0, is added to the
     pair's.
@@ -144,7 +144,7 @@ def slide_line_kernel(slaves, masters, pairs, energy, approaching, dt,
     """
     xs, vs, ms = slaves
     xm, vm, mm = masters
-    slave, seg_nodes, segment = pairs
+    slave, seg_nodes, segment, friction = pairs
     for k in range(slave.shape[0]):
         i, a, b = slave[k], seg_nodes[segment[k], 0], seg_nodes[segment[k], 1]
         L, nx, ny, xi, d = _pair_frame(xm, a, b, xs[i, 0], xs[i, 1])
@@ -170,9 +170,9 @@ def slide_line_kernel(slaves, masters, pairs, energy, approaching, dt,
                 _push(xm, b, -f2 * q * dt, nx, ny)
             energy[k] = 0.5 * g * q
             approaching[k] = True
-            if friction > 0.0:
+            if friction[k] > 0.0:
                 energy[k] += _rub(slaves, masters, (i, a, b), (c1, c2, fi, f1, f2, w),
-                                  friction * q, (-ny, nx, dt))
+                                  friction[k] * q, (-ny, nx, dt))
         if dt == 0.0 and d < 0.0:
             gap = -d / w
             _push(xs, i, fi * gap, nx, ny)
@@ -273,8 +273,9 @@ def slide_line_apply(xs: Array, vs: Array, ms: Array, xm: Array, vm: Array, mm: 
         return energy, approaching
     n1, n2 = seg_nodes[segment, 0], seg_nodes[segment, 1]
     check_masses(ms, mm, slave, n1, n2, xs, xm)
-    status = slide_line_kernel((xs, vs, ms), (xm, vm, mm), (slave, seg_nodes, segment), energy,
-                               approaching, 0.0 if dt is None else float(dt), float(friction))
+    mu = np.full(slave.shape[0], float(friction))
+    status = slide_line_kernel((xs, vs, ms), (xm, vm, mm), (slave, seg_nodes, segment, mu),
+                               energy, approaching, 0.0 if dt is None else float(dt))
     if status != _OK:
         k = status
         raise ValueError(

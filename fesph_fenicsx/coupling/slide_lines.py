@@ -18,7 +18,7 @@ from mpi4py import MPI
 
 from ..contact.segments import XI_TOL_DEFAULT, best_contacts, shifted_segments
 from ..contact.slide_line import check_masses, slide_line_kernel
-from ..contact.surface import NodeExchange, put_rows
+from ..contact.surface import NodeExchange, allgather, joined, put_rows
 from ..contact.walls import wall_gap
 from ..grid import VerletPairs, points_in_cells, verlet_pairs
 from ..jit import kernel
@@ -98,8 +98,8 @@ def find_particle_contacts(particles, surface, R, ref, pairs, settings):  # prag
 
 
 @kernel
-def correct_particles(particles, R, hits, walls, nodes, surface, move, fe_nodes, maps
-                      ):  # pragma: no cover
+def correct_particles(particles, R, hits, walls, nodes, surface, move, fe_nodes, maps,
+                      friction):  # pragma: no cover
     """The contacts of :func:`particle_contacts` corrected by eq. 3 in particle order
     (:func:`~fesph_fenicsx.contact.slide_line.slide_line_kernel`): the slave is the point of
     the disc's surface nearest the segment (mass ∞ if the particle touches a wall).
@@ -109,7 +109,8 @@ def correct_particles(particles, R, hits, walls, nodes, surface, move, fe_nodes,
     Particle and node velocities are updated in place, positions too with ``move``; the
     nodes are written back into the rank's FE nodes ``fe_nodes`` = (x, v, held components)
     by ``maps`` = (local rows, rows in ``nodes``) (:func:`~fesph_fenicsx.contact.surface.
-    put_rows`). Returns (status, particles, segments, energy taken out, J): status −1 if
+    put_rows`). ``friction`` = (particle bodies, segment bodies, μ by body pair): each pair's
+    Coulomb coefficient. Returns (status, particles, segments, energy taken out, J): status −1 if
     applied; k ≥ 0 if pair k has a mass ≤ 0 or NaN (or all three infinite), nothing
     modified; −2 − k if pair k is degenerate (pairs before it applied, nothing written
     back)."""
@@ -132,8 +133,13 @@ def correct_particles(particles, R, hits, walls, nodes, surface, move, fe_nodes,
                 or (np.isinf(ms[c]) and np.isinf(m1) and np.isinf(m2))):
             return c, sl, sg, 0.0
     xm = xn if move else xn.copy()
-    status = slide_line_kernel((xs, vs, ms), (xm, vn, mn), (np.arange(count), seg, sg),
-                               energy, np.zeros(count, dtype=np.bool_), 0.0, 0.0)
+    p_body, seg_body, mu_of = friction
+    mu = np.zeros(count)
+    if mu_of.shape[0]:
+        for c in range(count):
+            mu[c] = mu_of[p_body[sl[c]], seg_body[sg[c]]]
+    status = slide_line_kernel((xs, vs, ms), (xm, vn, mn), (np.arange(count), seg, sg, mu),
+                               energy, np.zeros(count, dtype=np.bool_), 0.0)
     if status != -1:
         return -2 - status, sl, sg, 0.0
     total = 0.0
@@ -150,7 +156,7 @@ def correct_particles(particles, R, hits, walls, nodes, surface, move, fe_nodes,
 
 @kernel
 def slide_pass(particles, surface, R, ref, pairs, settings, walls, move, fe_nodes, maps,
-               inside):  # pragma: no cover
+               inside, friction):  # pragma: no cover
     """The stage's compiled part in one call: :func:`find_particle_contacts`, then
     :func:`correct_particles` unless a zero-length segment stops it, no particle hit, or
     some contact awaits the in-cell test (``inside`` of no row: not made yet).
@@ -168,7 +174,7 @@ def slide_pass(particles, surface, R, ref, pairs, settings, walls, move, fe_node
         return bad, nrm, listed, ask, hit, False, -1, none, none, 0.0
     hits = (best_k, best_d, inside if inside.shape[0] else np.zeros(px.shape[0], np.bool_))
     status, sl, sg, energy = correct_particles(particles, R, hits, walls, (xn, vn, mn),
-                                               (seg, nrm), move, fe_nodes, maps)
+                                               (seg, nrm), move, fe_nodes, maps, friction)
     return bad, nrm, listed, ask, hit, True, status, sl, sg, energy
 
 
@@ -192,9 +198,16 @@ class ParticleSlideLines:
         self._candidates = VerletPairs()
         self._version = -1
         self._surface = None
+        # μ by (particle body, segment body), either way round (a particle is always the
+        # slave); no rows without friction (the kernel then skips it)
+        n_bodies = len(model.fe.body_tags)
+        self._mu = np.zeros((n_bodies, n_bodies) if model.friction else (0, 0))
+        for (a, b), mu in model.friction.items():
+            self._mu[a, b] = self._mu[b, a] = mu
 
     def _surface_now(self):
-        """Collective. (global ids, :class:`NodeExchange`, segments as rows of the ids)."""
+        """Collective. (global ids, :class:`NodeExchange`, segments as rows of the ids, the
+        body of each segment)."""
         model = self.model
         if self._version != model.boundary.version or self._surface is None:
             fe = model.fe
@@ -203,7 +216,14 @@ class ParticleSlideLines:
             if model.mode == "axisymmetric" and seg.shape[0]:  # the axis keeps its nodes
                 on_axis = np.abs(exchange.positions(fe)[:, 0]) <= model.surface.wall_tol
                 seg = seg[~(on_axis[seg[:, 0]] & on_axis[seg[:, 1]])]
-            self._surface = (gids, exchange, np.ascontiguousarray(seg, dtype=np.int64))
+            seg_body = np.zeros(0, dtype=np.int64)
+            if self._mu.shape[0]:  # the body of a segment's first node (nodes are one body's)
+                node_body = np.zeros(fe.n_nodes, dtype=np.int64)
+                node_body[fe.cells] = fe.body[:, None]
+                body = joined(allgather(fe.comm, node_body[exchange.mine]))[exchange.order]
+                seg_body = np.ascontiguousarray(body[seg[:, 0]]) if seg.shape[0] else seg_body
+            self._surface = (gids, exchange, np.ascontiguousarray(seg, dtype=np.int64),
+                             seg_body)
             self._version = model.boundary.version
         return self._surface
 
@@ -211,7 +231,7 @@ class ParticleSlideLines:
         """Collective. Correct the particles in contact with the FE surface."""
         model = self.model
         fe, P = model.fe, model.particles
-        gids, exchange, seg = self._surface_now()
+        gids, exchange, seg, seg_body = self._surface_now()
         if seg.shape[0] == 0:
             return
         xn, vn, mn = exchange.gather(fe)
@@ -220,8 +240,9 @@ class ParticleSlideLines:
         pairs = self._candidates
         args = ((P.x, P.v, P.m, reach), (xn, vn, mn, seg), R)
         rest = (model.walls, self.move, (fe.x, fe.v, fe.fixed), (exchange.local, exchange.pos))
+        friction = (P.body.astype(np.int64, copy=False), seg_body, self._mu)
         bad, nrm, listed, ask, hit, done, status, sl, sg, energy = slide_pass(
-            *args, *pairs.state(self._version), *rest, _NOT_TESTED)
+            *args, *pairs.state(self._version), *rest, _NOT_TESTED, friction)
         if bad >= 0:
             raise ValueError(f"slide lines: FE surface segment {bad} (global nodes "
                              f"{gids[seg[bad]].tolist()}) has zero length")
@@ -232,7 +253,7 @@ class ParticleSlideLines:
             inside = np.zeros(P.n, dtype=bool)
             inside[ask] = self._in_active_cells(P.x[ask])
             status, sl, sg, energy = slide_pass(
-                *args, *pairs.state(self._version), *rest, inside)[6:]
+                *args, *pairs.state(self._version), *rest, inside, friction)[6:]
         if status >= 0:  # a massless point: report it as slide_line_apply does
             xs = P.x[sl] - reach[sl, None] * nrm[sg]
             gap = np.array([wall_gap(x[0], x[1], model.walls) for x in P.x[sl]])

@@ -99,6 +99,11 @@ class Model:
             if unknown:
                 raise ValueError(f"Settings: field 'friction' names {unknown[0]!r}, not a body "
                                  f"of the scene (bodies: {', '.join(sorted(names))})")
+        index = {scene.body_names[t]: k for k, t in enumerate(sorted(scene.bodies))}
+        #: Settings.friction by body index (the cells' ``body``, the particles' too):
+        #: (slave body, master body) -> μ.
+        self.friction = {(index[a], index[b]): float(mu)
+                         for (a, b), mu in (settings.friction or {}).items()}
         # m: a node this close to a wall or the axis is on it (the same on every rank).
         self.node_tol = 1e-6 * math.sqrt(self.comm.allreduce(
             float(self.fe.area0.min(initial=math.inf)), op=MPI.MIN))

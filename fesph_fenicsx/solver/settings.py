@@ -45,11 +45,13 @@ class Settings:
         gravity: a uniform body acceleration (g_x, g_y), m/s² (axisymmetric: along the axis
             only, g_x = 0); its work is booked (``gravity``, ``particle_gravity``: the
             change of the bodies' potential energy).
-        friction: Coulomb coefficients of the slide lines between FE bodies (methods fe
-            and coupled): {(slave body name, master body name): μ}; the first body's nodes
-            carry the friction on the second's segments (one way: name the smaller or
-            finer body first); pairs not named slide freely. (A wall's coefficient is the
-            wall's: ``RigidWall(friction=...)``.)
+        friction: Coulomb coefficients of the slide lines between bodies (methods fe and
+            coupled): {(slave body name, master body name): μ}. Between FE bodies the first
+            body's nodes carry the friction on the second's segments (one way: name the
+            smaller or finer body first); a particle of either body sliding on an FE
+            surface of the other gets it too. Pairs not named slide freely; particles
+            against particles have none. (A wall's coefficient is the wall's:
+            ``RigidWall(friction=...)``.)
         sph: options of the SPH rate evaluation (kernel, viscosity, momentum form).
         h_factor: h₀ / (cell or lattice size), ALGORITHM.md §3.2 [choice] 1.2–1.5.
         lattice: method "sph" only: body index -> (n_x, n_y) particle counts on a regular

@@ -182,3 +182,68 @@ def test_friction_names_bodies_of_the_scene():
         Simulation(scene, Settings(friction={("blok", "body1"): 0.2}))
     with pytest.raises(ValueError, match="'friction'"):
         Settings(friction={("a", "b"): -1.0})
+
+
+# -- the slide line's Coulomb impulse (contact.slide_line, shared by every slide line) -----------
+@pytest.mark.parametrize("slip, sticks", [(6.0, False), (0.5, True)])
+def test_slide_line_friction_is_coulomb_and_conserves_momentum(slip, sticks):
+    """A point approaching a segment of two movable nodes with a tangential slip: the normal
+    result is the frictionless one; the tangential impulse is μ times the normal one
+    (sliding) or what stops the slip (sticking), shared with eq. (3)'s weights, so the
+    momentum of the three points is kept; the pair's energy is the kinetic energy lost."""
+    from fesph_fenicsx.contact.slide_line import slide_line_apply
+
+    xm = np.array([[0.0, 0.0], [1e-3, 0.0]])
+    seg = np.array([[1, 0]])  # node 1 → 0: the outward normal is +y
+    mm = np.array([2.0, 3.0])
+    xs = np.array([[0.3e-3, -1e-7]])  # 0.1 µm into the master, ξ = 0.7 from node 1
+    ms = np.array([1.5])
+    vs0 = np.array([[slip, -4.0]])
+    vm0 = np.array([[0.0, 1.0], [0.0, 0.5]])
+    out = {}
+    for mu in (0.0, MU):
+        vs, vm = vs0.copy(), vm0.copy()
+        e, _ = slide_line_apply(xs.copy(), vs, ms, xm.copy(), vm, mm, [0], seg, [0], dt=1e-9,
+                                friction=mu)
+        out[mu] = (vs, vm, float(e[0]))
+    (vs_f, _, e_f), (vs_c, vm_c, e_c) = out[0.0], out[MU]
+
+    def momentum(vs, vm):
+        return ms @ vs + mm @ vm
+
+    def kinetic(vs, vm):
+        return 0.5 * (ms @ (vs ** 2).sum(1) + mm @ (vm ** 2).sum(1))
+
+    np.testing.assert_allclose(momentum(vs_c, vm_c), momentum(vs0, vm0), rtol=0, atol=1e-14)
+    np.testing.assert_allclose(vs_c[:, 1], vs_f[:, 1], rtol=1e-14)  # normal: frictionless
+    J = ms[0] * (vs_f[0, 1] - vs0[0, 1])  # the normal impulse on the slave, N s
+    Jt = ms[0] * (vs_c[0, 0] - vs0[0, 0])  # the tangential one
+    v_seg = 0.7 * vm_c[0, 0] + 0.3 * vm_c[1, 0]  # the segment's under the slave
+    if sticks:
+        assert vs_c[0, 0] == pytest.approx(v_seg, abs=1e-12) and abs(Jt) < MU * J
+    else:
+        assert -Jt == pytest.approx(MU * J, rel=1e-12) and vs_c[0, 0] > v_seg
+    assert e_c == pytest.approx(kinetic(vs0, vm0) - kinetic(vs_c, vm_c), rel=1e-10)
+    assert e_c > e_f
+
+
+def test_particles_slide_on_fe_surfaces_with_friction():
+    """The coupled rod on the plate (1 mm cells, 150 steps, particles on the crater's FE
+    surface) with μ = 0.3 between rod and target:
+    the slide lines take more energy out than without friction and the balance closes within
+    2 % (the z momentum is not a check here: the particles' axisymmetric forces do not keep
+    it, issue 17; the kernel test above shows the friction impulses keep it)."""
+    from fesph_fenicsx.cases import rod_target_scene
+
+    booked = {}
+    for mu in (0.0, 0.3):
+        sim = Simulation(rod_target_scene(COMM, "plate", cell_size=1e-3),
+                         Settings(method="coupled", end_time=1.0, rest_fraction=None,
+                                  friction={("rod", "target"): mu}))
+        for _ in range(150):
+            sim.step()
+        assert sim.particles.n > 50
+        assert sim.energy_error() < 0.02
+        b = sim.booked_totals()
+        booked[mu] = b["slide_line"] + b["body_contact"]
+    assert booked[0.3] > booked[0.0] > 0.0
