@@ -149,8 +149,8 @@ def run_parser(prog: str = "fesph run") -> argparse.ArgumentParser:
                    help="taylor: refinement of the paper's 7 x 47 quads, 1 (default 1: 658 "
                    "triangles of 0.54 mm)")
     p.add_argument("--cell-size", type=positive("m"), metavar="H",
-                   help="rods: cell (or particle) size, m "
-                   "(default: the paper's per method)")
+                   help="rods: cell (or particle) size, m (default: the paper's per "
+                   "method); .geo meshes: the largest cell size, m (gmsh Mesh.MeshSizeMax)")
     p.add_argument("--cfl", type=positive("Courant number"), metavar="C", default=0.5,
                    help="Courant number, 1 (default 0.5)")
     p.add_argument("--out", metavar="DIR",
@@ -253,7 +253,7 @@ def wall_option(text: str):
 
 #: Options that only some targets take: option -> the targets' kinds.
 _ONLY = {"resolution": {"taylor"}, "diagonal": {"taylor"}, "no_rest_stop": {"taylor"},
-         "particles_per_cell": {"taylor"}, "cell_size": {"rod"}, "times": {"rod"},
+         "particles_per_cell": {"taylor"}, "cell_size": {"rod", "mesh"}, "times": {"rod"},
          "sph_energy": {"rod"}, "restart": {"taylor", "rod"}, "velocity": {"taylor", "rod"},
          "body": {"mesh"}, "boundary": {"mesh"}, "wall": {"mesh"}, "mode": {"mesh"},
          "gravity": {"mesh", "scene"}}
@@ -288,6 +288,9 @@ def arguments(argv=None, prog: str = "fesph run") -> argparse.Namespace:
         p.error(f"argument --method: one method for {args.target!r}, got {args.method}")
     if args.paraview is not None and args.paraview < 0:
         p.error(f"argument --paraview: must be >= 0, got {args.paraview}")
+    if kind == "mesh" and args.cell_size and Path(args.target).suffix != ".geo":
+        p.error(f"argument --cell-size: {args.target} is meshed already (only a .geo script "
+                "is meshed here)")
     if kind == "mesh" and not args.body:
         p.error(f"{args.target}: name its bodies: --body NAME=MATERIAL:VX,VY (fesph materials)")
     args.kind = kind
@@ -371,7 +374,8 @@ def scene_from(args: argparse.Namespace, comm):
     if args.kind == "mesh":
         return Scene.from_file(path, comm, bodies=dict(args.body),
                                boundaries=dict(args.boundary or ()),
-                               mode=args.mode or "axisymmetric", walls=tuple(args.wall or ()))
+                               mode=args.mode or "axisymmetric", walls=tuple(args.wall or ()),
+                               mesh_size=args.cell_size)
     import runpy
 
     if not path.is_file():

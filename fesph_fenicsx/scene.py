@@ -316,8 +316,14 @@ class Scene:
     @classmethod
     def from_file(cls, path: str | Path, comm, bodies: dict, boundaries: dict | None = None,
                   mode: str = "axisymmetric", walls=(), parameters: dict | None = None,
-                  rank: int = 0) -> Scene:
-        """Collective. A scene from a gmsh ``.geo`` script (meshed here) or ``.msh`` file."""
+                  rank: int = 0, mesh_size: float | None = None) -> Scene:
+        """Collective. A scene from a gmsh ``.geo`` script (meshed here, its cells at most
+        ``mesh_size`` m across if given: gmsh's Mesh.MeshSizeMax) or ``.msh`` file."""
+        if mesh_size is not None and not (mesh_size > 0 and math.isfinite(mesh_size)):
+            raise ValueError(f"Scene: mesh_size must be > 0 m, got {mesh_size!r}")
+        if mesh_size is not None and Path(path).suffix != ".geo":
+            raise ValueError(f"Scene: mesh_size is for a .geo script (meshed here); "
+                             f"{str(path)!r} is meshed already")
         path = Path(path)
         if not comm.bcast(path.is_file() if comm.rank == rank else None, root=rank):
             raise FileNotFoundError(f"Scene: mesh file {str(path)!r} does not exist")
@@ -332,6 +338,8 @@ class Scene:
                         gmsh.onelab.setNumber(f"Parameters/{k}", [float(v)])
                     gmsh.open(str(path))
                     if path.suffix == ".geo":
+                        if mesh_size is not None:
+                            gmsh.option.setNumber("Mesh.MeshSizeMax", float(mesh_size))
                         gmsh.model.mesh.generate(2)
                 except Exception as err:  # gmsh's last error (a syntax error: file, line)
                     problem = f"gmsh cannot read it: {err}"

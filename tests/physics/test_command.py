@@ -92,6 +92,22 @@ def test_a_user_geo_runs_with_its_bodies(tmp_path):
         assert json.loads((base / "out" / "summary.json").read_text()) == summary
 
 
+def test_a_user_geo_meshed_finer_with_cell_size(tmp_path):
+    """--cell-size caps gmsh's cell size: half the script's 0.5 mm gives about four times
+    the cells (3 to 5: gmsh's triangulation is not a regular refinement)."""
+    base = shared_dir(tmp_path)
+    geo = base / "bar.geo"
+    if COMM.rank == 0:
+        geo.write_text(BAR_GEO)
+    COMM.barrier()
+    common = ["--body", "bar=steel:0,-100", "--boundary", "axis=axis", "--method", "fe",
+              "--end-time", "1e-7", "--paraview", "0", "--quiet"]
+    coarse = fesph([str(geo), *common, "--out", str(base / "a")])
+    fine = fesph([str(geo), *common, "--cell-size", "0.25e-3", "--out", str(base / "b")])
+    assert 3.0 < fine["n_cells"] / coarse["n_cells"] < 5.0, (coarse["n_cells"],
+                                                             fine["n_cells"])
+
+
 def test_a_scene_file_runs(tmp_path):
     """SCENE.py defining scene(comm): the same bar, the same run as from the .geo."""
     base = shared_dir(tmp_path)
@@ -115,6 +131,7 @@ def test_a_scene_file_runs(tmp_path):
     (["bar.geo", "--body", "bar=steel:1"], "expected 2 comma-separated numbers (m/s)"),
     (["bar.geo", "--body", "bar=steel", "--wall", "0,0:0,0"], "non-zero 2-vector"),
     (["bar.geo", "--body", "bar=steel", "--wall", "0,0:0,1:-1"], "'friction'"),
+    (["bar.msh", "--body", "bar=steel", "--cell-size", "1e-3"], "is meshed already"),
     (["taylor", "--method", "fe", "sph"], "one method"),
     (["taylor", "--velocity", "-5"], "must be > 0 (m/s)"),
     (["taylor", "--body", "bar=steel"], "--body: not for 'taylor'"),
