@@ -306,7 +306,7 @@ def output_options(args: argparse.Namespace) -> dict:
         options["out"] = args.out
     if args.paraview is not None:
         options["paraview"] = args.paraview
-    if args.paraview_every is not None and args.kind != "rod":
+    if args.paraview_every is not None:
         options["paraview_every"] = args.paraview_every
     return options
 

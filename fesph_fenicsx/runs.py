@@ -298,15 +298,17 @@ def rod_simulation(comm, case: str = "plate", method: str = "coupled",
 
 def rod_method(comm, out_dir: Path, times, method: str | None = None, paraview: int = 10,
                checkpoint_every: float | None = None, quiet: bool = False, restart=None,
-               case: str = "plate", **options) -> Record:
+               case: str = "plate", paraview_every: float | None = None,
+               **options) -> Record:
     """Collective. One method's rod run, to the last of ``times`` (s), driven with its
     outputs in ``out_dir``: figures ``{method}_{t}us.png``, ``history_{method}.csv``, the
     series in ``paraview_{method}/`` and the rod's measures at the figure times; ``options``
     as :func:`rod_simulation`'s. Rank 0 prints the stage timings unless ``quiet``."""
     sim = rod_simulation(comm, case, method, end_time=max(times), restart=restart, **options)
     method = sim.settings.method
-    frames = outputs_for(out_dir, sim.settings.end_time, paraview, paraview_dir=
-                         f"paraview_{method}", figure_times=tuple(times), prefix=method,
+    frames = outputs_for(out_dir, sim.settings.end_time, paraview, paraview_every,
+                         paraview_dir=f"paraview_{method}", figure_times=tuple(times),
+                         prefix=method,
                          history=f"history_{method}.csv", checkpoint_every=checkpoint_every,
                          measures=rod_target_measures, quiet=quiet)
     record = drive(sim, frames)

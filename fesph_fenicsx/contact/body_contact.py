@@ -6,7 +6,11 @@ get the momentum-conserving velocity correction, and move by dt times their velo
 segments). The surface is the boundary of the active, not failed cells (a failed cell leaves
 the sliding surfaces, §6), without the symmetry axis. Nodes are gathered and corrected
 identically on every rank; the work of the impulses is booked as ``body_contact``. A body
-pair with a Coulomb coefficient (``Settings.friction``) also resists sliding.
+pair with a Coulomb coefficient (``Settings.friction``, ``Model.friction``) also resists
+sliding: in the pass with the first named body's nodes on the second's segments only (one
+way, as LS-DYNA's slave side; both passes with μ stop a sliding block 7 % short, the second
+pass's normal impulses being corrections of the first's, not load:
+tests/physics/test_friction.py).
 """
 
 from __future__ import annotations
@@ -28,18 +32,10 @@ class BodyContact:
 
     def __init__(self, model):
         self.model = model
-        fe = model.fe
-        self._node_body = np.full(fe.n_nodes, -1, dtype=np.int64)
-        self._node_body[fe.cells] = fe.body[:, None]
         self._key = None
         self._surface = None
         self._candidates: dict[tuple[int, int], VerletPairs] = {}
         self.pairs_corrected = 0
-        # (slave body, master body) -> μ: friction acts in the pass with the first named
-        # body's nodes on the second's segments (one way, as LS-DYNA's slave side). Both
-        # passes with μ stop a sliding block 7 % short: the second pass's normal impulses
-        # are corrections of the first's, not load (tests/physics/test_friction.py).
-        self._friction = model.friction
 
     def _surface_now(self):
         """Collective. (global ids, passes, exchange), kept while the numbers of active and
@@ -57,7 +53,7 @@ class BodyContact:
         if model.mode == "axisymmetric" and seg.shape[0]:  # the axis keeps its nodes
             on_axis = np.abs(exchange.positions(fe)[:, 0]) <= model.node_tol
             seg = seg[~(on_axis[seg[:, 0]] & on_axis[seg[:, 1]])]
-        parts = allgather(fe.comm, (fe.global_node[mine], self._node_body[mine],
+        parts = allgather(fe.comm, (fe.global_node[mine], fe.node_body[mine],
                                     fe.input_node[mine]))
         pos = np.searchsorted(gids, np.concatenate([p[0] for p in parts]).astype(np.int64))
         body, order_key = np.empty(gids.size, np.int64), np.empty(gids.size, np.int64)
@@ -99,7 +95,7 @@ class BodyContact:
                 continue
             sl = slaves[hits.slave]
             slide_line_apply(x, v, m, x, v, m, sl, sb, hits.segment, dt=dt,
-                             friction=self._friction.get((a, b), 0.0))
+                             friction=model.friction.get((a, b), 0.0))
             pairs += int(sl.size)
             touched += [sl, sb[hits.segment].ravel()]
         if not touched:

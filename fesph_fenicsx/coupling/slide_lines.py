@@ -218,9 +218,7 @@ class ParticleSlideLines:
                 seg = seg[~(on_axis[seg[:, 0]] & on_axis[seg[:, 1]])]
             seg_body = np.zeros(0, dtype=np.int64)
             if self._mu.shape[0]:  # the body of a segment's first node (nodes are one body's)
-                node_body = np.zeros(fe.n_nodes, dtype=np.int64)
-                node_body[fe.cells] = fe.body[:, None]
-                body = joined(allgather(fe.comm, node_body[exchange.mine]))[exchange.order]
+                body = joined(allgather(fe.comm, fe.node_body[exchange.mine]))[exchange.order]
                 seg_body = np.ascontiguousarray(body[seg[:, 0]]) if seg.shape[0] else seg_body
             self._surface = (gids, exchange, np.ascontiguousarray(seg, dtype=np.int64),
                              seg_body)

@@ -44,7 +44,8 @@ class FESolid:
             thickness) and the fixed cell mass (kg); node_share: (n_cells, 3) each node's
             lumped share of its cell's mass, kg.
         body, material_index: body and material index of each cell; body_tags: the scene's
-            body tags in body-index order.
+            body tags in body-index order; node_body: the body of each local node (−1 for
+            a node of no local cell; bodies that meet share no nodes).
         global_node, input_node, input_cell: DOLFINx's global node numbers and the node's and
             cell's index in the input mesh (the same on any number of ranks).
     """
@@ -76,6 +77,8 @@ class FESolid:
         body_tag = scene.cell_body_tags()
         self.body_tags = sorted(scene.bodies)
         self.body = np.searchsorted(self.body_tags, body_tag).astype(np.int64)
+        self.node_body = np.full(self.n_nodes, -1, dtype=np.int64)
+        self.node_body[self.cells] = self.body[:, None]
         mat_of_tag = {t: materials.index(scene.bodies[t].material) for t in self.body_tags}
         self.material_index = np.array([mat_of_tag[t] for t in body_tag], dtype=np.int64)
         self.par = PointParameters.gather(materials, self.material_index)

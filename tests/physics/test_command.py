@@ -158,3 +158,12 @@ def test_fesph_run_taylor_gives_the_demos_summary(tmp_path):
     assert {k: v for k, v in ours.items() if k not in timed} == {
         k: v for k, v in demo.items() if k not in timed}
     assert ours["status"] == "end_time" and math.isfinite(ours["L_mm"])
+
+
+def test_rod_frames_every_paraview_every(tmp_path):
+    """--paraview-every DT gives the rod cases a frame every DT of simulated time (it was
+    dropped for them): t = 0, 1 and 2 µs."""
+    base = shared_dir(tmp_path)
+    summary = fesph(["rod-plate", "--method", "fe", "--cell-size", "2.5e-3", "--times", "2e-6",
+                     "--paraview-every", "1e-6", "--quiet", "--out", str(base / "out")])
+    assert summary["methods"]["fe"]["paraview_frames"] == 3
