@@ -207,14 +207,3 @@ def facet_vertices(msh) -> npt.NDArray[np.int32]:
 
 def is_triangle_mesh(msh) -> bool:
     return msh.topology.cell_type == dolfinx.mesh.CellType.triangle
-
-
-def xdmf_file(comm, path: str, mode: str = "w"):
-    return dolfinx.io.XDMFFile(comm, path, mode)
-
-
-def write_mesh_time_series(xdmf, msh, functions, t: float, first: bool) -> None:
-    if first:
-        xdmf.write_mesh(msh)
-    for f in functions:
-        xdmf.write_function(f, t)

@@ -2,20 +2,24 @@
 
 What ParaView gets from :class:`ParaViewWriter` in ``out_dir``:
 
-- ``fe.xdmf`` + ``frames/fe_NNNNNN.h5``: the FE mesh as it moves. Per frame, DOLFINx's
-  ``XDMFFile`` writes the heavy data of the mesh (it moves) and the fields into a file of
-  its own, and rank 0 appends the frame's grid to ``fe.xdmf``: one ``Temporal`` collection
-  named ``fe`` of ``Uniform`` grids, each with its own geometry and every field of
-  :data:`FE_FIELDS` — node velocity and displacement (P1), the others per cell. Threshold on
-  ``active`` (1 = in the FE system and not failed) to hide eroded or converted cells.
-- ``particles.xdmf`` + ``particles.h5`` (only if there are particles): the SPH particles of all
-  ranks, gathered to rank 0 and written with h5py as a ``Temporal`` collection of ``Polyvertex``
-  grids with the fields of :data:`PARTICLE_FIELDS`. A time at which there are no particles
-  anywhere gets no grid.
+- ``fe.xdmf``: the FE mesh as it moves, one ``Temporal`` collection named ``fe`` of
+  ``Uniform`` grids, each with its own geometry and every field of :data:`FE_FIELDS` — node
+  velocity and displacement (P1, per node), the others per cell. Threshold on ``active``
+  (1 = in the FE system and not failed) to hide eroded or converted cells. Every rank's
+  owned nodes and cells are gathered to rank 0 and listed in the order of the mesh given to
+  DOLFINx (gmsh's), so the files are the same on any number of ranks.
+- ``particles.xdmf`` (only if there are particles): the SPH particles of all ranks, gathered
+  to rank 0, as a ``Temporal`` collection of ``Polyvertex`` grids with the fields of
+  :data:`PARTICLE_FIELDS`. A time at which there are no particles anywhere gets no grid.
+- ``frames/NNNNNN.bin``: the heavy data of both series, one file per frame of raw
+  little-endian arrays, each named in the XML by its byte offset (XDMF ``Format="Binary"``
+  with ``Seek``). A frame costs a few ``write`` calls (h5py costs about
+  0.25 ms per HDF5 dataset, a frame has 20; benchmarks/MEASUREMENTS.md).
 
-Both XDMF files grow by appending (the cost of a frame does not grow with the frames
-before it) and are whole after every frame, so a run that stops anywhere leaves a series
-that reads back: in ParaView, or in Python with :func:`read_series`.
+The XDMF files grow by appending (the cost of a frame does not grow with the frames before
+it) and a frame's arrays are on disk before its grid is, so a run that stops anywhere leaves
+a series that reads back: in ParaView, or in Python with :func:`read_series` (meshio's XDMF
+reader ignores ``Seek``).
 
 Figures (matplotlib, drawn on rank 0 into Agg figures without touching pyplot's backend)
 follow the paper's Figs. 5–11: FE cells as filled triangles with thin edges, particles as
@@ -34,11 +38,8 @@ import xml.etree.ElementTree as ET
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-import dolfinx.fem
 import numpy as np
 import numpy.typing as npt
-
-from . import _dolfinx
 
 Array = npt.NDArray[np.float64]
 
@@ -79,7 +80,7 @@ LENGTH_SCALE = 1.0e3  # mm per m
 
 _FE_NAME = "fe"
 _PARTICLE_NAME = "particles"
-_FRAMES = "frames"  # the folder of the FE frames' heavy data
+_FRAMES = "frames"  # the folder of the frames' heavy data
 
 
 # --------------------------------------------------------------------------------------------
@@ -110,29 +111,32 @@ def cell_fields(fe) -> dict[str, np.ndarray]:
 
 
 def particle_fields(particles, rank: int = 0) -> dict[str, np.ndarray]:
-    """The :data:`PARTICLE_FIELDS` and the positions ("geometry") of a ParticleSet (copies).
+    """The :data:`PARTICLE_FIELDS` and the positions ("geometry") of a ParticleSet: views of
+    its arrays where the dtype is the file's (valid until the set changes).
 
     Args:
         particles: the ParticleSet. rank: the MPI rank holding it (the "rank" field).
     """
     n = len(particles)
     return {
-        "geometry": np.array(particles.x, dtype=np.float64).reshape(n, 2),
-        "velocity": np.array(particles.v, dtype=np.float64).reshape(n, 2),
-        "pressure": np.array(particles.p, dtype=np.float64),
+        "geometry": np.asarray(particles.x, dtype=np.float64).reshape(n, 2),
+        "velocity": np.asarray(particles.v, dtype=np.float64).reshape(n, 2),
+        "pressure": np.asarray(particles.p, dtype=np.float64),
         "von_mises": von_mises(np.asarray(particles.sdev).reshape(n, 3, 3)),
-        "plastic_strain": np.array(particles.eps_p, dtype=np.float64),
-        "density": np.array(particles.rho, dtype=np.float64),
-        "body": np.array(particles.body, dtype=np.int32),
+        "plastic_strain": np.asarray(particles.eps_p, dtype=np.float64),
+        "density": np.asarray(particles.rho, dtype=np.float64),
+        "body": np.asarray(particles.body, dtype=np.int32),
         "active": np.ones(n, dtype=np.int32),
-        "h": np.array(particles.h, dtype=np.float64),
-        "id": np.array(particles.id, dtype=np.int64),
+        "h": np.asarray(particles.h, dtype=np.float64),
+        "id": np.asarray(particles.id, dtype=np.int64),
         "rank": np.full(n, rank, dtype=np.int32),
     }
 
 
 def _gather_concat(comm, local: dict[str, np.ndarray]) -> dict[str, np.ndarray] | None:
     """Collective. Concatenate every rank's arrays (in rank order) on rank 0; None elsewhere."""
+    if comm.size == 1:
+        return local
     parts = comm.gather(local, root=0)
     if comm.rank != 0:
         return None
@@ -181,39 +185,89 @@ def check_writable(comm, out_dir: str | os.PathLike) -> Path:
 # --------------------------------------------------------------------------------------------
 
 
-def _data_item(parent: ET.Element, h5_name: str, dataset: str,
-               layout: tuple[tuple[int, ...], np.dtype]) -> None:
-    """An HDF DataItem of a dataset with the given (shape, dtype)."""
-    shape, dtype = layout
-    kind = "Int" if np.issubdtype(dtype, np.integer) else "Float"
-    ET.SubElement(parent, "DataItem", Dimensions=" ".join(str(d) for d in shape),
-                  NumberType=kind, Precision=str(np.dtype(dtype).itemsize),
-                  Format="HDF").text = f"{h5_name}:{dataset}"
+class _FrameData:
+    """The heavy data of one frame: raw little-endian arrays in one file,
+    ``frames/NNNNNN.bin``, each named in the XML by its byte offset (an XDMF ``Binary``
+    DataItem with ``Seek``). One file per frame, because VTK's XDMF reader keeps a binary
+    file's arrays across the time steps of a series: frames sharing one file with different
+    offsets all show the first one's data. Rank 0 only."""
+
+    def __init__(self, out_dir: Path, frame: int):
+        self.name = f"{_FRAMES}/{frame:06d}.bin"
+        self.path = os.path.join(out_dir, self.name)
+        self._arrays: list[np.ndarray] = []
+        self._offset = 0
+
+    def put(self, array: np.ndarray) -> str:
+        """Add an array; its DataItem (XML)."""
+        a = np.ascontiguousarray(array)
+        a = a.astype(a.dtype.newbyteorder("<"), copy=False)  # (no copy on a little-endian CPU)
+        self._arrays.append(a)
+        kind = "Int" if a.dtype.kind in "iu" else "Float"
+        item = (f'<DataItem Format="Binary" Endian="Little" Seek="{self._offset}" '
+                f'NumberType="{kind}" Precision="{a.dtype.itemsize}" '
+                f'Dimensions="{" ".join(str(d) for d in a.shape)}">{self.name}</DataItem>')
+        self._offset += a.nbytes
+        return item
+
+    def save(self) -> None:
+        """Write the file (before any grid that names it is appended to a series)."""
+        fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        try:
+            written = os.writev(fd, self._arrays)  # (one system call, no copy)
+            if written < self._offset:  # (rare on a regular file; the rest in one piece)
+                rest = memoryview(b"".join(a.tobytes() for a in self._arrays))[written:]
+                while rest:
+                    rest = rest[os.write(fd, rest):]
+        finally:
+            os.close(fd)
 
 
 class _Series:
-    """An XDMF temporal collection that grows by appending: rank 0 writes each grid before
-    the closing tags, so a write costs the same at frame 1 000 as at frame 1 and the file
-    is a whole XDMF after every frame."""
+    """An XDMF temporal collection that grows by appending: each grid is written before the
+    closing tags, so a frame costs the same whatever frames came before and the file is a
+    whole XDMF after every frame. Rank 0 only."""
 
     _TAIL = b"</Grid>\n</Domain>\n</Xdmf>\n"
 
     def __init__(self, path: Path, name: str):
-        self.path = path
         head = ('<?xml version="1.0" encoding="utf-8"?>\n<Xdmf Version="3.0">\n<Domain>\n'
                 f'<Grid Name="{name}" GridType="Collection" CollectionType="Temporal">\n')
-        path.write_bytes(head.encode() + self._TAIL)
+        self._xdmf = open(path, "w+b")
+        self._xdmf.write(head.encode() + self._TAIL)
+        self._xdmf.flush()
 
-    def append(self, grid: ET.Element) -> None:
-        ET.indent(grid, space="  ")
-        with open(self.path, "r+b") as f:
-            f.seek(-len(self._TAIL), os.SEEK_END)
-            f.write(ET.tostring(grid) + b"\n" + self._TAIL)
-            f.truncate()
+    def append(self, grid: str) -> None:
+        """Append a grid (XML) whose heavy data are saved."""
+        self._xdmf.seek(-len(self._TAIL), os.SEEK_END)
+        self._xdmf.write(grid.encode() + self._TAIL)
+        self._xdmf.flush()
+
+    def close(self) -> None:
+        self._xdmf.close()
+
+
+def _grid(name: str, t: float, topology: str, geometry: str,
+          attributes: Sequence[tuple[str, str, str]]) -> str:
+    """A Uniform grid (XML): attributes as (name, center, DataItem)."""
+    lines = [f'<Grid Name="{name}" GridType="Uniform">', f'  <Time Value="{float(t)!r}"/>',
+             f"  {topology}", f'  <Geometry GeometryType="XY">{geometry}</Geometry>']
+    for field_name, center, item in attributes:
+        kind = "Vector" if field_name == "velocity" or field_name in NODE_FIELDS else "Scalar"
+        lines.append(f'  <Attribute Name="{field_name}" AttributeType="{kind}" '
+                     f'Center="{center}">{item}</Attribute>')
+    return "\n".join([*lines, "</Grid>\n"])
+
+
+def _vector3(v: np.ndarray) -> np.ndarray:
+    """(n, 2) -> (n, 3) with a zero third component (ParaView's vectors)."""
+    out = np.zeros((len(v), 3))
+    out[:, :2] = v
+    return out
 
 
 class ParaViewWriter:
-    """XDMF/HDF5 time series of the FE mesh and the particles for ParaView (and Python:
+    """XDMF time series of the FE mesh and the particles for ParaView (and Python:
     :func:`read_series`).
 
     Collective: construct, :meth:`write` and :meth:`close` on every rank of ``comm``. Use as a
@@ -232,25 +286,29 @@ class ParaViewWriter:
         self.out_dir = check_writable(comm, out_dir)
         self.fe = fe
         self.particles = particles
-        msh = fe.msh
-        V0 = _dolfinx.dg0_space(msh)
-        self._dof0 = _dolfinx.cell_dofs(V0)[: fe.n_cells, 0]
-        self._functions = {}
-        for name in FE_FIELDS:
-            f = dolfinx.fem.Function(fe.V if name in NODE_FIELDS else V0)
-            f.name = name
-            self._functions[name] = f
         self._x0 = np.asarray(fe.scene.x0)[fe.geo_of_node, :2]
         self.fe_path = self.out_dir / f"{_FE_NAME}.xdmf"
         self.particles_path = self.out_dir / f"{_PARTICLE_NAME}.xdmf"
-        self.frames_dir = self.out_dir / _FRAMES
+        # The file lists nodes and cells in the order of the mesh given to DOLFINx, so it is
+        # the same on any number of ranks.
+        owned = slice(0, fe.n_owned_nodes)
+        numbering = _gather_concat(comm, {"node": fe.input_node[owned],
+                                          "cell": fe.input_cell,
+                                          "cell_nodes": fe.input_node[fe.cells]})
         self._fe_series = self._particle_series = None
         if comm.rank == 0:
-            self.frames_dir.mkdir(exist_ok=True)
-            self._fe_series = _Series(self.fe_path, _FE_NAME)
+            self._node_order = np.argsort(numbering["node"], kind="stable")
+            self._cell_order = np.argsort(numbering["cell"], kind="stable")
+            sorted_nodes = numbering["node"][self._node_order]
+            self._topology = np.searchsorted(sorted_nodes,
+                                             numbering["cell_nodes"][self._cell_order])
             self.particles_path.unlink(missing_ok=True)
-            self.particles_path.with_suffix(".h5").unlink(missing_ok=True)
+            for stale in (self.out_dir / _FRAMES).glob("*.bin"):  # (an earlier run's)
+                stale.unlink()
+            (self.out_dir / _FRAMES).mkdir(exist_ok=True)
+            self._fe_series = _Series(self.fe_path, _FE_NAME)
         comm.barrier()
+        self._topology_item = None
         self.times: list[float] = []
         self.particle_steps: list[tuple[float, int]] = []  # (time s, number of particles)
         self._closed = False
@@ -269,103 +327,79 @@ class ParaViewWriter:
         if self.times and not t > self.times[-1]:
             raise ValueError(f"ParaViewWriter.write: time {t!r} s must be greater than the "
                              f"last time written, {self.times[-1]!r} s")
-        self._write_fe(t)
-        self._write_particles(t)
+        frame = _FrameData(self.out_dir, len(self.times)) if self.comm.rank == 0 else None
+        fe_grid = self._fe_grid(t, frame)
+        particle_grid = self._particle_grid(t, frame)
+        failure = None
+        if frame is not None:
+            try:
+                frame.save()
+                self._fe_series.append(fe_grid)
+                if particle_grid is not None:
+                    if self._particle_series is None:
+                        self._particle_series = _Series(self.particles_path, _PARTICLE_NAME)
+                    self._particle_series.append(particle_grid)
+            except OSError as err:  # (a full disk, say: raised on every rank, not only 0)
+                failure = (err.errno, f"ParaView frame at t = {t!r} s in "
+                           f"{str(self.out_dir)!r}: {err.strerror or err}")
+        if self.comm.size > 1:
+            failure = self.comm.bcast(failure, root=0)
+        if failure is not None:
+            raise OSError(*failure)
         self.times.append(float(t))
 
-    def _write_fe(self, t: float) -> None:
-        """One DOLFINx XDMF file set per frame in frames/ (its heavy data; DOLFINx rewrites
-        a file's whole XML at each write, so one file per frame keeps that small), and its
-        grid appended to fe.xdmf."""
+    def _fe_grid(self, t: float, frame: _FrameData | None) -> str | None:
+        """Collective. The owned nodes' and cells' values of every rank, gathered to rank 0
+        and put in the mesh's input order; the topology once (frame 0), every frame naming
+        it. Rank 0: the frame's grid."""
         fe = self.fe
-        fe.set_geometry()  # the mesh geometry must be the current node positions
-        values = {**cell_fields(fe), "velocity": fe.v, "displacement": fe.x - self._x0}
-        for name, f in self._functions.items():
-            if name in NODE_FIELDS:
-                f.x.array.reshape(-1, 2)[:] = values[name]
-            else:
-                f.x.array[self._dof0] = values[name]
-                _dolfinx.scatter_forward(f.x)  # owned cell values -> ghost cells
-        stem = f"{_FE_NAME}_{len(self.times):06d}"
-        path = self.frames_dir / f"{stem}.xdmf"
-        with _dolfinx.xdmf_file(self.comm, str(path), "w") as xdmf:
-            xdmf.write_mesh(fe.msh)
-            for f in self._functions.values():
-                xdmf.write_function(f, t)
-        if self.comm.rank == 0:
-            self._fe_series.append(self._frame_grid(path, t))
-            path.unlink()  # (its grid is in fe.xdmf now; the .h5 stays)
+        owned = slice(0, fe.n_owned_nodes)
+        data = _gather_concat(self.comm, {"geometry": fe.x[owned],
+                                          "velocity": fe.v[owned],
+                                          "displacement": fe.x[owned] - self._x0[owned],
+                                          **cell_fields(fe)})
+        if frame is None:
+            return None
+        if self._topology_item is None:
+            self._topology_item = frame.put(self._topology)
+        nodes, cells = self._node_order, self._cell_order
+        attributes = [(name, "Node", frame.put(_vector3(data[name][nodes])))
+                      for name in NODE_FIELDS]
+        attributes += [(name, "Cell", frame.put(data[name][cells]))
+                       for name in FE_FIELDS if name not in NODE_FIELDS]
+        topology = (f'<Topology TopologyType="Triangle" NumberOfElements="{len(cells)}" '
+                    f'NodesPerElement="3">{self._topology_item}</Topology>')
+        return _grid(_FE_NAME, t, topology, frame.put(data["geometry"][nodes]), attributes)
 
-    def _frame_grid(self, path: Path, t: float) -> ET.Element:
-        """Rank 0: one Uniform grid of the frame (geometry, topology, every field) from the
-        XML DOLFINx wrote, its heavy data named from out_dir."""
-        grids = ET.parse(path).getroot().find("Domain").findall("Grid")
-        mesh = next(g for g in grids if g.get("GridType") == "Uniform")
-        series = {g.get("Name"): g.find("Grid") for g in grids
-                  if g.get("CollectionType") == "Temporal"}
-        grid = ET.Element("Grid", Name=_FE_NAME, GridType="Uniform")
-        ET.SubElement(grid, "Time", Value=repr(float(t)))
-        grid.append(mesh.find("Topology"))
-        grid.append(mesh.find("Geometry"))
-        for name in FE_FIELDS:
-            grid.append(series[name].find("Attribute"))
-        for item in grid.iter("DataItem"):
-            if item.get("Format") == "HDF":
-                item.text = f"{_FRAMES}/{item.text.strip()}"
-        return grid
-
-    def _write_particles(self, t: float) -> None:
+    def _particle_grid(self, t: float, frame: _FrameData | None) -> str | None:
+        """Collective. Every rank's particles gathered to rank 0. Rank 0: the frame's grid,
+        or None if there is no particle anywhere."""
         # Every rank takes part in the gather if any rank has a particle set.
-        if not self.comm.allreduce(int(self.particles is not None)):
-            return
+        has_particles = int(self.particles is not None)
+        if not (has_particles if self.comm.size == 1 else self.comm.allreduce(has_particles)):
+            return None
         local = (_empty_particle_fields() if self.particles is None
                  else particle_fields(self.particles, self.comm.rank))
         data = _gather_concat(self.comm, local)
-        if self.comm.rank != 0 or not len(data["id"]):
-            return
-        import h5py
-
-        h5_path = self.particles_path.with_suffix(".h5")
-        k = len(self.particle_steps)
+        if frame is None or not len(data["id"]):
+            return None
         n = len(data["id"])
-        arrays = {"geometry": data["geometry"],
-                  "connectivity": np.arange(n, dtype=np.int64).reshape(n, 1)}
-        for name in PARTICLE_FIELDS:
-            value = data[name]
-            if name == "velocity":  # ParaView vectors have 3 components
-                value = np.column_stack([value, np.zeros(n)])
-            arrays[name] = value
-        group = f"step_{k:06d}"
-        with h5py.File(h5_path, "w" if k == 0 else "a") as h5:
-            g = h5.create_group(group)
-            g.attrs["time"] = float(t)
-            for name, value in arrays.items():
-                g.create_dataset(name, data=value)
-        if self._particle_series is None:
-            self._particle_series = _Series(self.particles_path, _PARTICLE_NAME)
-        self._particle_series.append(self._particle_grid(t, n, group, arrays, h5_path.name))
+        topology = (f'<Topology TopologyType="Polyvertex" NumberOfElements="{n}" '
+                    f'NodesPerElement="1">{frame.put(np.arange(n, dtype=np.int64))}'
+                    "</Topology>")
+        attributes = [(name, "Node", frame.put(_vector3(data[name]) if name == "velocity"
+                                               else data[name]))
+                      for name in PARTICLE_FIELDS]
         self.particle_steps.append((float(t), n))
-
-    @staticmethod
-    def _particle_grid(t: float, n: int, group: str, arrays, h5_name: str) -> ET.Element:
-        grid = ET.Element("Grid", Name=_PARTICLE_NAME, GridType="Uniform")
-        ET.SubElement(grid, "Time", Value=repr(float(t)))
-        topo = ET.SubElement(grid, "Topology", TopologyType="Polyvertex",
-                             NumberOfElements=str(n), NodesPerElement="1")
-        layout = {k: (v.shape, v.dtype) for k, v in arrays.items()}
-        _data_item(topo, h5_name, f"/{group}/connectivity", layout["connectivity"])
-        geo = ET.SubElement(grid, "Geometry", GeometryType="XY")
-        _data_item(geo, h5_name, f"/{group}/geometry", layout["geometry"])
-        for name in PARTICLE_FIELDS:
-            kind = "Vector" if name == "velocity" else "Scalar"
-            att = ET.SubElement(grid, "Attribute", Name=name, AttributeType=kind,
-                                Center="Node")
-            _data_item(att, h5_name, f"/{group}/{name}", layout[name])
-        return grid
+        return _grid(_PARTICLE_NAME, t, topology, frame.put(data["geometry"]), attributes)
 
     def close(self) -> None:
         """Collective. Close the writer (idempotent; every frame is complete on disk as soon
         as :meth:`write` returns)."""
+        for series in (self._fe_series, self._particle_series):
+            if series is not None:
+                series.close()
+        self._fe_series = self._particle_series = None
         self._closed = True
 
 
@@ -374,34 +408,31 @@ def read_series(path: str | os.PathLike) -> list[dict]:
     ``particles.xdmf``), in time order: each a dict with ``time`` (s), ``points`` (n, 2)
     m, ``cells`` ((m, 3) node indices of the triangles; None for particles) and ``fields``
     (name -> array: per cell or per point, vectors with 3 components as ParaView has them).
-    (meshio's TimeSeriesReader reads every frame on the first frame's points; this reads
-    each frame's own.) Any rank may call it; it reads with h5py."""
-    import h5py
-
+    Any rank may call it."""
     path = Path(path)
-    files: dict[str, h5py.File] = {}
 
     def read(item: ET.Element) -> np.ndarray:
-        name, dataset = item.text.strip().split(":")
-        if name not in files:
-            files[name] = h5py.File(path.parent / name, "r")
-        return files[name][dataset][()]
+        if item.get("Format") != "Binary":
+            raise ValueError(f"{path}: a DataItem of format {item.get('Format')!r}; "
+                             "read_series reads the Binary items ParaViewWriter writes")
+        kind = "i" if item.get("NumberType") == "Int" else "f"
+        endian = "<" if item.get("Endian", "Little") == "Little" else ">"
+        dtype = np.dtype(f"{endian}{kind}{item.get('Precision')}")
+        shape = tuple(int(d) for d in item.get("Dimensions").split())
+        return np.fromfile(path.parent / item.text.strip(), dtype=dtype,
+                           count=math.prod(shape),
+                           offset=int(item.get("Seek", 0))).reshape(shape)
 
     frames = []
-    try:
-        for grid in ET.parse(path).getroot().find("Domain").find("Grid").findall("Grid"):
-            topo = grid.find("Topology")
-            points = read(grid.find("Geometry/DataItem"))[:, :2]
-            cells = (None if topo.get("TopologyType") == "Polyvertex"
-                     else read(topo.find("DataItem")))
-            fields = {a.get("Name"): read(a.find("DataItem")) for a in grid.findall("Attribute")}
-            frames.append({"time": float(grid.find("Time").get("Value")), "points": points,
-                           "cells": cells,
-                           "fields": {k: v.reshape(len(v), -1)[:, 0] if v.ndim == 2
-                                      and v.shape[1] == 1 else v for k, v in fields.items()}})
-    finally:
-        for f in files.values():
-            f.close()
+    for grid in ET.parse(path).getroot().find("Domain").find("Grid").findall("Grid"):
+        topo = grid.find("Topology")
+        frames.append({
+            "time": float(grid.find("Time").get("Value")),
+            "points": read(grid.find("Geometry/DataItem")),
+            "cells": (None if topo.get("TopologyType") == "Polyvertex"
+                      else read(topo.find("DataItem"))),
+            "fields": {a.get("Name"): read(a.find("DataItem"))
+                       for a in grid.findall("Attribute")}})
     return sorted(frames, key=lambda fr: fr["time"])
 
 

@@ -4,9 +4,9 @@
 # available).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-# (the package's dependencies, pyproject.toml; python3-pytest, python3-meshio for the tests)
+# (the package's dependencies, pyproject.toml; python3-pytest for the tests)
 PKGS="python3-dolfinx python3-gmsh python3-mpi4py python3-scipy python3-numba \
-python3-matplotlib python3-h5py python3-tqdm python3-pytest python3-meshio python3-venv \
+python3-matplotlib python3-tqdm python3-pytest python3-venv \
 python3-pip openmpi-bin"
 SUDO=""
 if [ "$(id -u)" -ne 0 ]; then SUDO=sudo; fi

@@ -14,8 +14,6 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import dolfinx.mesh
-import h5py
-import meshio
 import numpy as np
 import pytest
 from matplotlib.colors import to_rgb
@@ -31,7 +29,7 @@ from fesph_fenicsx.scene import Body, Scene
 from fesph_fenicsx.sph import ParticleSet
 
 COMM = MPI.COMM_WORLD
-# Written values are float64 copies of the in-memory ones (HDF5 stores them bit for bit); the
+# Written values are float64 copies of the in-memory ones (stored bit for bit); the
 # only arithmetic is the cell mean of 3 node velocities and sqrt(3/2 s:s), done in a possibly
 # different order: a few ulps of the value.
 RTOL = 16 * np.finfo(np.float64).eps
@@ -122,10 +120,16 @@ def expected_particles(ps: ParticleSet) -> dict[str, np.ndarray]:
             "rank": gather(np.full(len(ps), COMM.rank))}
 
 
-def h5_dataset(xdmf: Path, item: ET.Element) -> np.ndarray:
-    fname, dataset = item.text.strip().split(":")
-    with h5py.File(xdmf.parent / fname, "r") as h5:
-        return h5[dataset][()]
+def data_item(xdmf: Path, item: ET.Element) -> np.ndarray:
+    """The array of an XDMF Binary DataItem, read from its file at its Seek offset (the
+    test's own reader, not output.read_series)."""
+    assert item.get("Format") == "Binary" and item.get("Endian") == "Little"
+    kind = {"Float": "f", "Int": "i"}[item.get("NumberType")]
+    dtype = np.dtype(f"<{kind}{item.get('Precision')}")
+    shape = [int(d) for d in item.get("Dimensions").split()]
+    raw = (xdmf.parent / item.text.strip()).read_bytes()
+    offset = int(item.get("Seek"))
+    return np.frombuffer(raw, dtype, count=int(np.prod(shape)), offset=offset).reshape(shape)
 
 
 @pytest.mark.parametrize("particles", ["some", "none", "empty"])
@@ -133,7 +137,7 @@ def test_paraview_series(shared_dir, particles):
     """Two output times of a moved FE solid with random state; particles: a few per rank,
     None, or empty sets (no particle files). The XDMF has one temporal collection per file
     set, the mesh moves, every field reads back equal to the values in memory (cells matched
-    by centroid), a third-party reader (meshio) parses both series, and the particles of
+    by centroid), the package's reader gives every frame on its own points, and the particles of
     all ranks appear once."""
     fe = make_fe()
     with_particles = particles == "some"
@@ -157,13 +161,13 @@ def test_paraview_series(shared_dir, particles):
     steps = grids[0].findall("Grid")
     assert [float(g.find("Time").get("Value")) for g in steps] == list(T)
     for step, exp in zip(steps, expected):
-        x = h5_dataset(path, step.find("Geometry/DataItem"))
-        cells = h5_dataset(path, step.find("Topology/DataItem"))
+        x = data_item(path, step.find("Geometry/DataItem"))
+        cells = data_item(path, step.find("Topology/DataItem"))
         assert cells.shape == (len(exp["pressure"]), 3)
         # Match written cells to in-memory cells by centroid (no assumption on the order).
         dist, order = cKDTree(exp["centroid"]).query(x[cells, :2].mean(axis=1))
         assert dist.max() < 1e-12 * R and len(set(order.tolist())) == len(order)
-        att = {a.get("Name"): h5_dataset(path, a.find("DataItem"))
+        att = {a.get("Name"): data_item(path, a.find("DataItem"))
                for a in step.findall("Attribute")}
         assert set(att) == set(output.FE_FIELDS)
         centers = {a.get("Name"): a.get("Center") for a in step.findall("Attribute")}
@@ -179,26 +183,20 @@ def test_paraview_series(shared_dir, particles):
         for name in ("pressure", "von_mises", "plastic_strain", "density", "body", "active"):
             np.testing.assert_allclose(att[name].ravel(), exp[name][order], rtol=RTOL,
                                        err_msg=name)
-    with meshio.xdmf.TimeSeriesReader(path) as reader:  # a third-party reader parses it
-        _, cells_io = reader.read_points_cells()
-        assert reader.num_steps == len(T) and len(cells_io[0].data) == len(exp["pressure"])
-        _, point_data, cell_data = reader.read_data(1)
-        assert set(point_data) == set(output.NODE_FIELDS)
-        assert set(point_data) | set(cell_data) == set(output.FE_FIELDS)
-    # The package's reader: every frame on its own points (meshio keeps the first frame's).
+    # The package's reader: every frame on its own points.
     frames = output.read_series(path)
     assert [f["time"] for f in frames] == list(T)
     for frame, step in zip(frames, steps):
         np.testing.assert_array_equal(frame["points"],
-                                      h5_dataset(path, step.find("Geometry/DataItem"))[:, :2])
+                                      data_item(path, step.find("Geometry/DataItem"))[:, :2])
         assert frame["cells"].shape == (len(expected[0]["pressure"]), 3)
         assert set(frame["fields"]) == set(output.FE_FIELDS)
     assert not np.array_equal(frames[0]["points"], frames[1]["points"])  # the mesh moved
 
     # Particles: one file set, Polyvertex grids, all ranks' particles.
     ppath = shared_dir / "particles.xdmf"
-    assert ppath.exists() == with_particles and ppath.with_suffix(".h5").exists() == \
-        with_particles
+    assert ppath.exists() == with_particles  # (heavy data: one file per frame, both series)
+    assert len(list((shared_dir / "frames").glob("*.bin"))) == len(T)
     if not with_particles:
         return
     grids = ET.parse(ppath).getroot().findall("Domain/Grid")
@@ -209,9 +207,9 @@ def test_paraview_series(shared_dir, particles):
         n = len(exp["h"])
         assert step.find("Topology").get("TopologyType") == "Polyvertex"
         assert int(step.find("Topology").get("NumberOfElements")) == n
-        np.testing.assert_array_equal(h5_dataset(ppath, step.find("Geometry/DataItem")),
+        np.testing.assert_array_equal(data_item(ppath, step.find("Geometry/DataItem")),
                                       exp["geometry"])
-        att = {a.get("Name"): h5_dataset(ppath, a.find("DataItem"))
+        att = {a.get("Name"): data_item(ppath, a.find("DataItem"))
                for a in step.findall("Attribute")}
         assert set(att) == set(output.PARTICLE_FIELDS)
         np.testing.assert_array_equal(att["velocity"][:, :2], exp["velocity"])
@@ -219,15 +217,33 @@ def test_paraview_series(shared_dir, particles):
                      "active", "rank"):
             np.testing.assert_allclose(att[name], exp[name], rtol=RTOL, err_msg=name)
         assert len(set(zip(att["rank"].tolist(), att["id"].tolist()))) == n
-    with meshio.xdmf.TimeSeriesReader(ppath) as reader:
-        points, cells_io = reader.read_points_cells()
-        assert reader.num_steps == len(T) and len(points) == len(expected_p[0]["h"])
     frames = output.read_series(ppath)
     assert [f["time"] for f in frames] == list(T)
     for frame, exp in zip(frames, expected_p):
         assert frame["cells"] is None
         np.testing.assert_array_equal(frame["points"], exp["geometry"])
         np.testing.assert_array_equal(frame["fields"]["h"], exp["h"])
+
+
+def test_fe_series_lists_the_mesh_in_input_order(shared_dir):
+    """fe.xdmf lists the nodes and cells in the order of the mesh given to DOLFINx (the
+    same on any number of ranks): frame 0's points and cells equal every rank's owned nodes
+    and cells sorted by their input index, exactly, and its velocity matches its points."""
+    fe = make_fe()
+    set_state(fe, 0)
+    with output.ParaViewWriter(COMM, shared_dir, fe) as writer:
+        writer.write(0.0)
+    o = slice(0, fe.n_owned_nodes)
+    node_index, node_x = gather(fe.input_node[o]), gather(fe.x[o])
+    cell_index, cell_nodes = gather(fe.input_cell), gather(fe.input_node[fe.cells])
+    if COMM.rank != 0:
+        return
+    frame = output.read_series(shared_dir / "fe.xdmf")[0]
+    assert sorted(node_index.tolist()) == list(range(len(node_index)))  # (input: 0..n-1)
+    np.testing.assert_array_equal(frame["points"], node_x[np.argsort(node_index)])
+    np.testing.assert_array_equal(frame["cells"], cell_nodes[np.argsort(cell_index)])
+    p = frame["points"]
+    np.testing.assert_array_equal(frame["fields"]["velocity"][:, 1], 50 + 10 * p[:, 0])
 
 
 def test_the_series_is_whole_after_every_frame(shared_dir):
@@ -337,6 +353,24 @@ def test_check_writable(shared_dir):
         output.ParaViewWriter(COMM, blocker / "out", make_fe())
 
 
+def test_a_frame_that_cannot_be_written_fails_on_every_rank(shared_dir):
+    """A frame rank 0 cannot write (its folder replaced by a file mid-run) is an OSError
+    naming the frame's time on every rank, not a hang of the other ranks."""
+    fe = make_fe()
+    writer = output.ParaViewWriter(COMM, shared_dir, fe)
+    writer.write(0.0)
+    if COMM.rank == 0:
+        frames = shared_dir / "frames"
+        for f in frames.iterdir():
+            f.unlink()
+        frames.rmdir()
+        frames.write_text("not a folder")
+    COMM.barrier()
+    with pytest.raises(OSError, match=r"ParaView frame at t = 1e-06 s"):
+        writer.write(1e-6)
+    writer.close()
+
+
 def test_progress_silent_off_rank0(capsys):
     """The progress bar prints nothing off rank 0, nor when disabled or (by default) not on
     a terminal; forced on at rank 0 it shows the simulated time and the steps per second."""
@@ -399,9 +433,9 @@ def test_coupled_output_reads_back(coupled_output):
         return
     path = out / "fe.xdmf"
     step = last_grid(path)
-    x = h5_dataset(path, step.find("Geometry/DataItem"))
-    cells = h5_dataset(path, step.find("Topology/DataItem"))
-    att = {a.get("Name"): h5_dataset(path, a.find("DataItem")) for a in step.findall("Attribute")}
+    x = data_item(path, step.find("Geometry/DataItem"))
+    cells = data_item(path, step.find("Topology/DataItem"))
+    att = {a.get("Name"): data_item(path, a.find("DataItem")) for a in step.findall("Attribute")}
     assert set(att) == set(output.FE_FIELDS)
     assert cells.shape[0] == cen.shape[0]  # every cell written, `active` to threshold on
     assert int(att["active"].sum()) == n_active
@@ -412,9 +446,9 @@ def test_coupled_output_reads_back(coupled_output):
     ppath = out / "particles.xdmf"
     pstep = last_grid(ppath)
     assert int(pstep.find("Topology").get("NumberOfElements")) == P.n
-    np.testing.assert_allclose(h5_dataset(ppath, pstep.find("Geometry/DataItem")), P.x,
+    np.testing.assert_allclose(data_item(ppath, pstep.find("Geometry/DataItem")), P.x,
                                rtol=1e-12)
-    patt = {a.get("Name"): h5_dataset(ppath, a.find("DataItem"))
+    patt = {a.get("Name"): data_item(ppath, a.find("DataItem"))
             for a in pstep.findall("Attribute")}
     assert set(patt) == set(output.PARTICLE_FIELDS)
     np.testing.assert_allclose(patt["h"].ravel(), P.h, rtol=1e-12)
