@@ -47,11 +47,13 @@ def stage_table(rows: list[dict], keys: tuple[str, str], digits: int) -> list[st
     return lines
 
 
-def write(out: Path, payload: dict, lines: list[str]) -> None:
-    """``out``.json (the numbers) and ``out``.md (the tables), and the tables printed."""
+def write(out: Path, payload: dict, lines: list[str], echo: bool = True) -> None:
+    """``out``.json (the numbers) and ``out``.md (the tables), and the tables printed
+    (unless not ``echo``)."""
     out.with_suffix(".json").write_text(json.dumps(payload, indent=2))
     out.with_suffix(".md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    if echo:
+        print("\n".join(lines))
 
 
 def run_interleaved(sims: dict, order: list, piece: float) -> tuple[dict, int]:

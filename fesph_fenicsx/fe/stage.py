@@ -76,10 +76,14 @@ class FEStage:
                          f"{fe.centroid()[inverted]} m")
         if eos_bad >= 0:
             c = eos_bad
-            rho = fe.cell_mass[c] / fe.cell_volume()[c]
-            model.report(f"cell {c} at {fe.centroid()[c]} m: density {rho:.6g} kg/m^3 is "
-                         f"past the Mie-Grueneisen limit (eta = {1 - fe.par.rho0[c] / rho:.4g}, "
-                         f"1/s = {1 / fe.par.s[c]:.4g})")
+            volume = float(fe.cell_volume()[c])
+            if volume > 0:
+                rho = fe.cell_mass[c] / volume
+                what = (f"density {rho:.6g} kg/m^3 is past the Mie-Grueneisen limit (eta = "
+                        f"{1 - fe.par.rho0[c] / rho:.4g}, 1/s = {1 / fe.par.s[c]:.4g})")
+            else:  # (no density to speak of: the cell has no volume left)
+                what = f"volume {volume:.3g} m^3, the cell has collapsed"
+            model.report(f"cell {c} at {fe.centroid()[c]} m: {what}")
 
     def forces(self, external: np.ndarray | None) -> None:
         """Collective. f_int − f_ext at the new geometry (``external``: this rank's nodal
