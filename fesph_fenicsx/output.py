@@ -253,7 +253,7 @@ def _grid(name: str, t: float, topology: str, geometry: str,
     lines = [f'<Grid Name="{name}" GridType="Uniform">', f'  <Time Value="{float(t)!r}"/>',
              f"  {topology}", f'  <Geometry GeometryType="XY">{geometry}</Geometry>']
     for field_name, center, item in attributes:
-        kind = "Vector" if field_name == "velocity" or field_name in NODE_FIELDS else "Scalar"
+        kind = "Vector" if field_name in NODE_FIELDS else "Scalar"  # (particles: velocity)
         lines.append(f'  <Attribute Name="{field_name}" AttributeType="{kind}" '
                      f'Center="{center}">{item}</Attribute>')
     return "\n".join([*lines, "</Grid>\n"])
@@ -310,7 +310,6 @@ class ParaViewWriter:
         comm.barrier()
         self._topology_item = None
         self.times: list[float] = []
-        self.particle_steps: list[tuple[float, int]] = []  # (time s, number of particles)
         self._closed = False
 
     def __enter__(self) -> ParaViewWriter:
@@ -390,7 +389,6 @@ class ParaViewWriter:
         attributes = [(name, "Node", frame.put(_vector3(data[name]) if name == "velocity"
                                                else data[name]))
                       for name in PARTICLE_FIELDS]
-        self.particle_steps.append((float(t), n))
         return _grid(_PARTICLE_NAME, t, topology, frame.put(data["geometry"]), attributes)
 
     def close(self) -> None:
