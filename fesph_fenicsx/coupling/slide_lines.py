@@ -22,6 +22,7 @@ from ..contact.surface import NodeExchange, allgather, joined, put_rows
 from ..contact.walls import wall_gap
 from ..grid import VerletPairs, points_in_cells, verlet_pairs
 from ..jit import kernel
+from ..sph.mirrors import plane_table
 
 
 @kernel
@@ -184,7 +185,8 @@ _NOT_TESTED = np.zeros(0, dtype=np.bool_)
 class ParticleSlideLines:
     """The coupled method's slide lines between the particles and the FE surface (module
     docstring). The surface (its nodes' exchange and its segments, without those on the
-    symmetry axis) is kept until the FE region changes; the candidate (particle, segment)
+    symmetry planes: the axis and the roller groups, :mod:`~fesph_fenicsx.sph.mirrors`) is
+    kept until the FE region changes; the candidate (particle, segment)
     pairs come from a Verlet list over the pushed-out segments' midpoints.
 
     Attributes:
@@ -213,9 +215,12 @@ class ParticleSlideLines:
             fe = model.fe
             exchange, seg = NodeExchange.of_segments(fe, model.boundary.segment_gids(False))
             gids = exchange.gid
-            if model.mode == "axisymmetric" and seg.shape[0]:  # the axis keeps its nodes
-                on_axis = np.abs(exchange.positions(fe)[:, 0]) <= model.surface.wall_tol
-                seg = seg[~(on_axis[seg[:, 0]] & on_axis[seg[:, 1]])]
+            planes = plane_table(model.mode, model.planes)
+            if planes.shape[0] and seg.shape[0]:  # a symmetry plane is not a slide line
+                x = exchange.positions(fe)
+                for k, c, _ in planes:
+                    on = np.abs(x[:, int(k)] - c) <= model.surface.wall_tol
+                    seg = seg[~(on[seg[:, 0]] & on[seg[:, 1]])]
             seg_body = np.zeros(0, dtype=np.int64)
             if self._mu.shape[0]:  # the body of a segment's first node (nodes are one body's)
                 body = joined(allgather(fe.comm, fe.node_body[exchange.mine]))[exchange.order]

@@ -13,6 +13,7 @@ from ..contact.walls import wall_constraint
 from ..jit import kernel
 from ..materials import C0, GAMMA0, RHO0, G, S
 from .kernel import eq2
+from .mirrors import reflect_crossings
 
 
 @kernel
@@ -50,12 +51,13 @@ def stable_step(kin, rho, p, e, mat, h_factor):  # pragma: no cover
 
 
 @kernel
-def predict(kin, a, reach, steps, walls, gravity, axisymmetric):  # pragma: no cover
+def predict(kin, a, reach, steps, walls, gravity, planes):  # pragma: no cover
     """In place on the particles' x and v: v^{n+½} = v^{n−½} + Δt̄ (a + g), the walls
     (:func:`~fesph_fenicsx.contact.walls.wall_constraint`, a particle's surface ``reach``
-    from its centre), x^{n+1} = xⁿ + Δt v^{n+½}, and (axisymmetric) a ring that crossed the
-    axis reflected with its radial velocity. ``steps`` = (Δt, Δt̄). Returns (v^{n−½}, the
-    walls' work as (push, friction), the work against gravity −Σ m g·Δx), J."""
+    from its centre), x^{n+1} = xⁿ + Δt v^{n+½}, and a particle that crossed a symmetry
+    plane (the axis, a roller group: ``planes``, :mod:`~fesph_fenicsx.sph.mirrors`)
+    reflected with its normal velocity. ``steps`` = (Δt, Δt̄). Returns (v^{n−½}, the walls'
+    work as (push, friction), the work against gravity −Σ m g·Δx), J."""
     x, v, m = kin[0], kin[1], kin[3]
     dt, dt_avg = steps
     v_old = v.copy()
@@ -64,13 +66,12 @@ def predict(kin, a, reach, steps, walls, gravity, axisymmetric):  # pragma: no c
             v[i, c] = v_old[i, c] + dt_avg * (a[i, c] + gravity[c])
     work = wall_constraint(x, v_old, v, m, reach, x.shape[0], dt, walls)
     lifted = 0.0
+    x_old = x.copy()
     for i in range(x.shape[0]):
         lifted -= m[i] * dt * (gravity[0] * v[i, 0] + gravity[1] * v[i, 1])
         for c in range(2):
             x[i, c] = x[i, c] + dt * v[i, c]
-        if axisymmetric and x[i, 0] < 0.0:
-            x[i, 0] *= -1.0
-            v[i, 0] *= -1.0
+    reflect_crossings(x_old, x, v, planes)
     return v_old, work, lifted
 
 

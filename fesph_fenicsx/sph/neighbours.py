@@ -1,16 +1,19 @@
 """The SPH neighbour list: Verlet-skin candidate pairs over real particles, mirrors and ghosts.
 
 Extended indexing (the rates use it too): [0, n) real particles, then the mirrors of real
-particles across r = 0 (axisymmetric), then the ghosts (FE cells, ALGORITHM.md §5.1), then
-the mirrors of ghosts. A pair is kept only with a real side (i < n): ghosts and mirrors take
-part in the sums of real particles but receive nothing.
+particles across the symmetry planes (:mod:`~fesph_fenicsx.sph.mirrors`: the axis r = 0 in
+axisymmetric mode, and the facet groups' planes), then the ghosts (FE cells, ALGORITHM.md
+§5.1), then the mirrors of ghosts. A pair is kept only with a real side (i < n): ghosts and
+mirrors take part in the sums of real particles but receive nothing.
 
-At a build, with R = κ·max(h)·(1 + skin + headroom), mirrors are made for the points with
-r < R, and the candidates are the pairs within (ρᵢ + ρⱼ)/2 of each point's reach
-ρ = κh + skin·κ·max h (:func:`~fesph_fenicsx.grid.pairs_within_reach`), sorted by (i, j).
+At a build, with R = κ·max(h)·(1 + skin + headroom), mirrors are made for the points
+within R of a plane (:func:`~fesph_fenicsx.sph.mirrors.mirror_rows`), and the candidates
+are the pairs within (ρᵢ + ρⱼ)/2 of each point's reach ρ = κh + skin·κ·max h
+(:func:`~fesph_fenicsx.grid.pairs_within_reach`), sorted by (i, j).
 The list is reused while 2 d_max + κ max h_now ≤ R and 2 d_max ≤ min(ρ − κ h_now), d_max the
 largest displacement of a real or ghost point since the build: then every pair with
-|xᵢⱼ| < κ h_ij now was kept, and every point that now needs a mirror had one
+|xᵢⱼ| < κ h_ij now was kept, and every point that now needs a mirror had one (an image is
+at least twice its point's distance to the plane away from its source's partners)
 (:func:`list_stale`). The headroom (0.25) lets points that come later with a larger h (ghosts
 of coarser cells) extend the list instead of rebuilding it.
 
@@ -28,27 +31,26 @@ import numpy.typing as npt
 from ..grid import max_displacement, pairs_within_reach
 from ..jit import kernel
 from .kernel import check_mode
+from .mirrors import NO_PLANES, image_points, mirror_rows, plane_table
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 
 _NO_MASK = np.zeros(0, dtype=np.bool_)
 _NO_IDS = np.zeros(0, dtype=np.int64)
+_NO_ROWS = np.zeros((0, 3), dtype=np.int64)
 
 
 @kernel
-def extended_points(x_real, x_ghost, mr, mg):  # pragma: no cover
-    """Positions in the extended indexing: real, mirrored real (r → −r), ghost, mirrored
-    ghost."""
+def extended_points(x_real, x_ghost, mr, mg, planes):  # pragma: no cover
+    """Positions in the extended indexing: real, mirrored real, ghost, mirrored ghost
+    (``mr``, ``mg``: the image rows of :func:`~fesph_fenicsx.sph.mirrors.mirror_rows`)."""
     n, nmr, ng, nmg = x_real.shape[0], mr.shape[0], x_ghost.shape[0], mg.shape[0]
     xe = np.empty((n + nmr + ng + nmg, 2))
     xe[:n] = x_real
-    for a in range(nmr):
-        xe[n + a, 0], xe[n + a, 1] = -x_real[mr[a], 0], x_real[mr[a], 1]
+    image_points(x_real, mr, planes, xe, n)
     xe[n + nmr:n + nmr + ng] = x_ghost
-    for a in range(nmg):
-        b = n + nmr + ng + a
-        xe[b, 0], xe[b, 1] = -x_ghost[mg[a], 0], x_ghost[mg[a], 1]
+    image_points(x_ghost, mg, planes, xe, n + nmr + ng)
     return xe
 
 
@@ -58,9 +60,11 @@ def extended_values(a_real, a_ghost, mr, mg):  # pragma: no cover
     n, nmr, ng = a_real.shape[0], mr.shape[0], a_ghost.shape[0]
     out = np.empty(n + nmr + ng + mg.shape[0])
     out[:n] = a_real
-    out[n:n + nmr] = a_real[mr]
+    for a in range(nmr):
+        out[n + a] = a_real[mr[a, 0]]
     out[n + nmr:n + nmr + ng] = a_ghost
-    out[n + nmr + ng:] = a_ghost[mg]
+    for a in range(mg.shape[0]):
+        out[n + nmr + ng + a] = a_ghost[mg[a, 0]]
     return out
 
 
@@ -114,37 +118,44 @@ def _ghost_map(old_g, new_g):  # pragma: no cover
 
 
 @kernel
-def _new_mirrors(mr0, mg0, x_real, n0, x_ghost, gmap, came, radius):  # pragma: no cover
-    """The mirrors after an extension: the old real ones, then the new particles with
-    r < R; the ghosts' mirrors of the old ghosts that stayed and of the new ones with r < R
-    (in ghost order)."""
-    n = x_real.shape[0]
+def _new_mirrors(mr0, mg0, points, n0, gmap, came, radius, planes):  # pragma: no cover
+    """The mirrors after an extension, ``points`` = (x_real, x_ghost): the old real ones,
+    then those of the new particles; the ghosts' mirrors of the old ghosts that stayed and
+    of the new ones, by ghost and plane (the order of a build); and for each old ghost
+    mirror its new row (−1: its ghost left)."""
+    x_real, x_ghost = points
+    mr = np.concatenate((mr0, mirror_rows(x_real, n0, planes, radius)))
+    came_at = np.flatnonzero(came)
+    fresh = mirror_rows(x_ghost[came_at], 0, planes, radius)
+    rows = np.empty((mg0.shape[0] + fresh.shape[0], 3), dtype=np.int64)
+    old = np.full(rows.shape[0], -1, dtype=np.int64)
     k = 0
-    for i in range(n0, n):
-        if x_real[i, 0] < radius:
-            k += 1
-    mr = np.empty(mr0.shape[0] + k, dtype=np.int64)
-    mr[:mr0.shape[0]] = mr0
-    k = mr0.shape[0]
-    for i in range(n0, n):
-        if x_real[i, 0] < radius:
-            mr[k] = i
-            k += 1
-    is_mg = np.zeros(x_ghost.shape[0], dtype=np.bool_)
     for a in range(mg0.shape[0]):
-        if gmap[mg0[a]] >= 0:
-            is_mg[gmap[mg0[a]]] = True
-    for g in range(x_ghost.shape[0]):
-        if came[g] and x_ghost[g, 0] < radius:
-            is_mg[g] = True
-    return mr, np.flatnonzero(is_mg).astype(np.int64)
+        if gmap[mg0[a, 0]] >= 0:
+            rows[k, 0], rows[k, 1], rows[k, 2] = gmap[mg0[a, 0]], mg0[a, 1], mg0[a, 2]
+            old[k] = a
+            k += 1
+    for a in range(fresh.shape[0]):
+        rows[k, 0], rows[k, 1], rows[k, 2] = came_at[fresh[a, 0]], fresh[a, 1], fresh[a, 2]
+        k += 1
+    npl = planes.shape[0] + 1
+    key = np.empty(k, dtype=np.int64)
+    for a in range(k):
+        key[a] = (rows[a, 0] * npl + rows[a, 1] + 1) * npl + rows[a, 2] + 1
+    order = np.argsort(key, kind="mergesort")
+    row_map = np.full(mg0.shape[0], -1, dtype=np.int64)
+    for a in range(k):
+        if old[order[a]] >= 0:
+            row_map[old[order[a]]] = a
+    return mr, rows[:k][order].copy(), row_map
 
 
 @kernel
-def _translate_pairs(pi, pj, sizes_old, sizes_new, mg0, gmap, mg_pos):  # pragma: no cover
+def _translate_pairs(pi, pj, sizes_old, sizes_new, gmap, row_map):  # pragma: no cover
     """The old candidate pairs in the new extended indexing (sizes (n, nmr, ng) before and
-    after); pairs with a ghost that left are dropped. Order preserving: the list stays
-    sorted by (i, j)."""
+    after, ``gmap`` the new place of each old ghost, ``row_map`` that of each old ghost
+    mirror); pairs with a ghost that left
+    are dropped. Order preserving: the list stays sorted by (i, j)."""
     n0, nmr0, ng0 = sizes_old
     n1, nmr1, ng1 = sizes_new
     oi = np.empty(pi.shape[0], dtype=np.int64)
@@ -160,8 +171,8 @@ def _translate_pairs(pi, pj, sizes_old, sizes_new, mg0, gmap, mg_pos):  # pragma
             g = gmap[j - n0 - nmr0]
             jn = -1 if g < 0 else n1 + nmr1 + g
         else:
-            g = gmap[mg0[j - n0 - nmr0 - ng0]]
-            jn = -1 if g < 0 or mg_pos[g] < 0 else n1 + nmr1 + ng1 + mg_pos[g]
+            g = row_map[j - n0 - nmr0 - ng0]
+            jn = -1 if g < 0 else n1 + nmr1 + ng1 + g
         if jn >= 0:
             oi[k], oj[k] = pi[c], jn
             k += 1
@@ -211,18 +222,19 @@ def _extension_applies(n0, ids, limits, h_real, h_ghost, margin):  # pragma: no 
 
 
 @kernel
-def extend_list(pairs, ref, ids, limits, points, margin, axi, rank, size):  # pragma: no cover
+def extend_list(pairs, ref, ids, limits, points, margin, planes, rank, size
+                ):  # pragma: no cover
     """Follow particles appended after the listed ones and ghosts that came and went,
     without a rebuild: the list's ``pairs`` and reference state ``ref``
     (:class:`NeighbourSearch`), ``ids`` = (listed particle ids, particle ids, listed ghost
     ids, ghost ids), ``points`` = (x_real, h_real, x_ghost, h_ghost).
 
-    Old pairs are re-indexed in order, mirrors are kept and made for the new points with
-    r < R, the pairs with a new point (reach κh + the build's margin) come from the cell
-    grid, and the two sorted lists are merged. New points' reference positions are their
-    present ones. An old point has moved up to d_now from its reference, so a pair with a
-    new point can later close in by 2 d_max + d_now: its pairs are taken within
-    (ρᵢ + ρⱼ)/2 + d_now, and the reuse test then covers them as it covers those of the build.
+    Old pairs are re-indexed in order, mirrors are kept and made for the new points within R of
+    a plane of ``planes``, the pairs with a new point (reach κh + the build's margin) come from
+    the cell grid, and the two sorted lists are merged. New points' reference positions are
+    their present ones. An old point has moved up to d_now from its reference, so a pair with a
+    new point can later close in by 2 d_max + d_now: its pairs are taken within (ρᵢ + ρⱼ)/2 +
+    d_now, and the reuse test then covers them as it covers those of the build.
 
     Returns (ok, the new pairs, the new reference state); ok False (rebuild instead) where
     the extension does not apply.
@@ -236,11 +248,8 @@ def extend_list(pairs, ref, ids, limits, points, margin, axi, rank, size):  # pr
         return False, pairs, ref
     n0, n, ng = x_real0.shape[0], x_real.shape[0], x_ghost.shape[0]
     gmap, came = _ghost_map(old_g, new_g)
-    mr, mg = mr0[:0].copy(), mg0[:0].copy()
-    if axi:
-        mr, mg = _new_mirrors(mr0, mg0, x_real, n0, x_ghost, gmap, came, radius)
-    else:
-        mr = mr0.copy()
+    mr, mg, row_map = _new_mirrors(mr0, mg0, (x_real, x_ghost), n0, gmap, came, radius,
+                                   planes)
     # reference positions and reaches: the old points keep theirs
     x0g = x_ghost.copy()
     reach_g = support * h_ghost + margin
@@ -258,19 +267,17 @@ def extend_list(pairs, ref, ids, limits, points, margin, axi, rank, size):  # pr
     reach_r[n0:] = support * h_real[n0:] + margin
     xr0 = np.empty((n, 2))
     xr0[:n0], xr0[n0:] = x_real0, x_real[n0:]
-    mg_pos = np.full(ng, -1, dtype=np.int64)
-    mg_pos[mg] = np.arange(mg.shape[0])
     nmr, nmg = mr.shape[0], mg.shape[0]
     ti, tj = _translate_pairs(pi, pj, (n0, mr0.shape[0], x_ghost0.shape[0]), (n, nmr, ng),
-                              mg0, gmap, mg_pos)
+                              gmap, row_map)
     new = np.zeros(n + nmr + ng + nmg, dtype=np.bool_)
     new[n0:n] = True
     for a in range(nmr):
-        new[n + a] = mr[a] >= n0
+        new[n + a] = mr[a, 0] >= n0
     new[n + nmr:n + nmr + ng] = came
     for a in range(nmg):
-        new[n + nmr + ng + a] = came[mg[a]]
-    xe = extended_points(x_real, x_ghost, mr, mg)
+        new[n + nmr + ng + a] = came[mg[a, 0]]
+    xe = extended_points(x_real, x_ghost, mr, mg, planes)
     ni, nj = pairs_within_reach(xe, extended_values(reach_r, reach_g, mr, mg), n, new, d_now,
                                 (rank, size, n + nmr))
     oi, oj = _merge_pairs(ti, tj, ni, nj)
@@ -288,10 +295,15 @@ class NeighbourSearch:
             one of every size-th particle from the r-th (particles are replicated), the
             pairs with a ghost (ghosts are each rank's own cells) the rank's; the rates add
             the sums over the ranks.
+        planes: the symmetry planes of the particles besides the axis, rows (k, c, s)
+            (:mod:`~fesph_fenicsx.sph.mirrors`).
 
     Attributes:
         pairs: (pairs_i, pairs_j, mirror_real, mirror_ghost): the candidate pairs in the
-            extended indexing, sorted by (i, j), and the real and ghost points with mirrors.
+            extended indexing, sorted by (i, j), and the image rows (source, plane, second
+            plane or −1) of the real and ghost points with mirrors.
+        planes: the plane table the image rows refer to (the axis first in axisymmetric
+            mode; :func:`~fesph_fenicsx.sph.mirrors.plane_table`), fixed at a build.
         reference: (x_real0, reach_real, x_ghost0, reach_ghost): positions (m) and reaches
             ρ (m) of the points at the build.
         ghost_ids: the ids of the ghosts the list was made for.
@@ -301,7 +313,7 @@ class NeighbourSearch:
     """
 
     def __init__(self, support: float = 2.0, skin: float = 0.1, headroom: float = 0.25,
-                 comm=None):
+                 comm=None, planes=NO_PLANES):
         if not support > 0.0:
             raise ValueError(f"NeighbourSearch: 'support' must be > 0, got {support!r}")
         for name, value in (("skin", skin), ("headroom", headroom)):
@@ -315,8 +327,10 @@ class NeighbourSearch:
         self.mode = None
         self._margin = 0.0
         self._real_ids = _NO_IDS
+        self._extra_planes = plane_table("plane_strain", planes)
+        self.planes = NO_PLANES
         z2, z1 = np.zeros((0, 2)), np.zeros(0)
-        self._set((_NO_IDS, _NO_IDS, _NO_IDS, _NO_IDS), (z2, z1, z2, z1), _NO_IDS, -1.0)
+        self._set((_NO_IDS, _NO_IDS, _NO_ROWS, _NO_ROWS), (z2, z1, z2, z1), _NO_IDS, -1.0)
 
     def _set(self, pairs, reference, ghost_ids, radius) -> None:
         self.pairs, self.reference, self.ghost_ids = pairs, reference, ghost_ids
@@ -382,8 +396,8 @@ class NeighbourSearch:
     def _extend(self, x_real, h_real, x_ghost, h_ghost, real_ids, ghost_ids) -> bool:
         ok, pairs, ref = extend_list(
             self.pairs, self.reference, (self._real_ids, real_ids, self.ghost_ids, ghost_ids),
-            self.limits, (x_real, h_real, x_ghost, h_ghost), self._margin,
-            self.mode == "axisymmetric", self._rank, self._size)
+            self.limits, (x_real, h_real, x_ghost, h_ghost), self._margin, self.planes,
+            self._rank, self._size)
         if not ok:
             return False
         self._set(pairs, ref, ghost_ids.copy(), self.radius)
@@ -394,12 +408,10 @@ class NeighbourSearch:
     def _build(self, mode, x_real, h_real, x_ghost, h_ghost, ghost_ids, real_ids) -> None:
         hmax = max(float(h_real.max(initial=0.0)), float(h_ghost.max(initial=0.0)))
         radius = self.support * hmax * (1.0 + self.skin + self.headroom)
-        if mode == "axisymmetric":
-            mr = np.flatnonzero(x_real[:, 0] < radius)
-            mg = np.flatnonzero(x_ghost[:, 0] < radius)
-        else:
-            mr = mg = _NO_IDS
-        xe = extended_points(x_real, x_ghost, mr, mg)
+        planes = plane_table(mode, self._extra_planes)
+        mr = mirror_rows(x_real, 0, planes, radius)
+        mg = mirror_rows(x_ghost, 0, planes, radius)
+        xe = extended_points(x_real, x_ghost, mr, mg, planes)
         ok = np.isfinite(xe).all(axis=1)
         if not ok.all():
             k = int(np.flatnonzero(~ok)[0])
@@ -415,6 +427,6 @@ class NeighbourSearch:
                                     (self._rank, self._size, x_real.shape[0] + mr.shape[0]))
         self._set((pi, pj, mr, mg), (x_real.copy(), reach_r, x_ghost.copy(), reach_g),
                   ghost_ids.copy(), radius)
-        self.mode = mode
+        self.mode, self.planes = mode, planes
         self._real_ids = real_ids.copy()
         self.n_builds += 1

@@ -37,6 +37,7 @@ from ..constitutive import point_sound_speed
 from ..jit import kernel
 from ..materials import PointParameters
 from .kernel import SIGMA_2D, check_mode, dw_shape, w_shape
+from .mirrors import image_flips, image_position
 from .neighbours import NeighbourSearch, list_stale
 from .particles import GhostSet, ParticleSet, no_ghosts
 
@@ -185,11 +186,14 @@ def artificial_stress(s0, s1, s2, rho, eps):  # pragma: no cover
 
 
 @kernel
-def extended_fields(pts, gh, mr, mg, opt):  # pragma: no cover
+def extended_fields(pts, gh, mirrors, planes, opt):  # pragma: no cover
     """The points of the sums in the extended indexing, one row each: (x0, x1, h, V, m′,
     ρ, c, v0, v1, σ_rr/ρ², σ_zz/ρ², σ_rz/ρ²) and the in-plane stress (σ_rr, σ_zz, σ_rz)
     with q, and the artificial stress (zeros when off). V is the planar volume (ring:
-    m/(2π max(r, f h) ρ)), m′ = ρV; mirrors flip r, v_r and σ_rz."""
+    m/(2π max(r, f h) ρ)), m′ = ρV. A mirror (``mirrors`` = (mr, mg), image rows of the
+    ``planes``) is its source reflected: the coordinate and velocity component normal to
+    each of its planes change sign, and σ_rz with one reflection."""
+    mr, mg = mirrors
     axi, r_min_factor, art_eps = opt[0], opt[1], opt[9]
     n, nmr, ng, nmg = pts[0].shape[0], mr.shape[0], gh[0].shape[0], mg.shape[0]
     ne = n + nmr + ng + nmg
@@ -210,11 +214,15 @@ def extended_fields(pts, gh, mr, mg, opt):  # pragma: no cover
             pt[k, 0], pt[k, 1], pt[k, 2], pt[k, 3] = x[i, 0], x[i, 1], h[i], V
             pt[k, 4], pt[k, 5], pt[k, 6], pt[k, 7], pt[k, 8] = rho[i] * V, rho[i], c[i], \
                 v[i, 0], v[i, 1]
-        for j in range(mir.shape[0]):  # mirrors: r, v_r and σ_rz change sign
-            k, src = km + j, k0 + mir[j]
+        for j in range(mir.shape[0]):  # mirrors: reflected across their planes
+            k, src = km + j, k0 + mir[j, 0]
+            f0, f1 = image_flips(mir[j], planes)
             pt[k] = pt[src]
-            pt[k, 0], pt[k, 7] = -pt[src, 0], -pt[src, 7]
-            se[k, 0], se[k, 1], se[k, 2] = se[src, 0], se[src, 1], -se[src, 2]
+            pt[k, 0], pt[k, 1] = image_position(pt[src, 0], pt[src, 1], mir[j], planes)
+            pt[k, 7] = -pt[src, 7] if f0 else pt[src, 7]
+            pt[k, 8] = -pt[src, 8] if f1 else pt[src, 8]
+            se[k, 0], se[k, 1] = se[src, 0], se[src, 1]
+            se[k, 2] = -se[src, 2] if f0 != f1 else se[src, 2]
     for k in range(ne):
         r2 = pt[k, 5] * pt[k, 5]
         pt[k, 9], pt[k, 10], pt[k, 11] = se[k, 0] / r2, se[k, 1] / r2, se[k, 2] / r2
@@ -371,12 +379,12 @@ def _stress_differences(se, a, b, Va, Vb, g0, g1, breal, gs):  # pragma: no cove
 
 
 @kernel
-def pair_sums(kin, stress, c, mat, gkin, gstress, gc, gids, pairs, ref, ids0, limits, opt
-              ):  # pragma: no cover
+def pair_sums(kin, stress, c, mat, gkin, gstress, gc, gids, pairs, ref, ids0, limits, planes,
+              opt):  # pragma: no cover
     """Pass 1 (module docstring): (ok, sums (n, N_SUMS), corrected-form sums (n, 6), the
     ghosts' reactions (extended points, 2), active pairs); ok False, and nothing computed,
     when the list is stale for these points. ``mat`` of no column: the sound speeds ``c``
-    as they are."""
+    as they are; ``planes`` the table of the list's image rows."""
     x, h, m = kin[0], kin[2], kin[3]
     rho, p = stress[0], stress[1]
     empty = np.zeros((0, N_SUMS)), np.zeros((0, 6)), np.zeros((0, 2))
@@ -387,7 +395,8 @@ def pair_sums(kin, stress, c, mat, gkin, gstress, gc, gids, pairs, ref, ids0, li
             c[i] = point_sound_speed(rho[i], p[i], mat, i)
     pi, pj, mr, mg = pairs
     n = x.shape[0]
-    pt, se, art = extended_fields(kin + stress + (c,), gkin + gstress + (gc,), mr, mg, opt)
+    pt, se, art = extended_fields(kin + stress + (c,), gkin + gstress + (gc,), (mr, mg),
+                                  planes, opt)
     acc = np.zeros((n, N_SUMS))
     gs = np.zeros((n, 6))
     fr = np.zeros((pt.shape[0], 2))
@@ -432,7 +441,7 @@ def finish(acc, gs, kin, stress, opt, reactions):  # pragma: no cover
     """Pass 2 (module docstring): (D, W, L, dρ/dt, dv/dt, de/dt, viscous heating, fallback)
     of every real particle from the summed pair terms, and the ghosts' forces
     (:func:`ghost_forces` of ``reactions`` = (fr, first ghost, number of ghosts, mirrored
-    ghosts))."""
+    ghosts, planes))."""
     x, v, h = kin[0], kin[1], kin[2]
     rho, p, q, sdev = stress
     axi, r_min_factor, corrected, cond_tol = opt[0], opt[1], opt[6], opt[8]
@@ -479,30 +488,31 @@ def finish(acc, gs, kin, stress, opt, reactions):  # pragma: no cover
 
 
 @kernel
-def both_passes(kin, stress, c, mat, gkin, gstress, gc, gids, pairs, ref, ids0, limits, opt
-                ):  # pragma: no cover
+def both_passes(kin, stress, c, mat, gkin, gstress, gc, gids, pairs, ref, ids0, limits,
+                planes, opt):  # pragma: no cover
     """:func:`pair_sums` then :func:`finish`, for a list whose pairs are all this rank's
     (nothing to add over ranks in between): (ok, the results of :func:`finish`, active
     pairs); ok False, and nothing computed, when the list is stale."""
     ok, acc, gs, fr, n_active = pair_sums(kin, stress, c, mat, gkin, gstress, gc, gids,
-                                          pairs, ref, ids0, limits, opt)
+                                          pairs, ref, ids0, limits, planes, opt)
     if not ok:
         t, v = np.zeros((0, 3, 3)), np.zeros((0, 2))
         return False, (t, t, np.zeros((0, 2, 2)), np.zeros(0), v, np.zeros(0), np.zeros(0),
                        np.zeros(0, dtype=np.bool_), v), 0
-    reactions = (fr, kin[0].shape[0] + pairs[2].shape[0], gkin[0].shape[0], pairs[3])
+    reactions = (fr, kin[0].shape[0] + pairs[2].shape[0], gkin[0].shape[0], pairs[3], planes)
     return True, finish(acc, gs, kin, stress, opt, reactions), n_active
 
 
 @kernel
-def ghost_forces(fr, first, ng, mirror_ghost):  # pragma: no cover
+def ghost_forces(fr, first, ng, mirror_ghost, planes):  # pragma: no cover
     """The ghosts' reactions (ng, 2), N: rows first..first + ng of ``fr``, each mirrored
-    ghost's (the rows after them) added to its ghost with r reflected."""
+    ghost's (the rows after them) added to its ghost, reflected back across its planes."""
     out = fr[first:first + ng].copy()
     for k in range(mirror_ghost.shape[0]):
-        g = mirror_ghost[k]
-        out[g, 0] -= fr[first + ng + k, 0]
-        out[g, 1] += fr[first + ng + k, 1]
+        g = mirror_ghost[k, 0]
+        f0, f1 = image_flips(mirror_ghost[k], planes)
+        out[g, 0] += -fr[first + ng + k, 0] if f0 else fr[first + ng + k, 0]
+        out[g, 1] += -fr[first + ng + k, 1] if f1 else fr[first + ng + k, 1]
     return out
 
 
@@ -546,7 +556,7 @@ class RateEvaluation:
         # The pairs split over ranks: pass 1 here, its sums added over the ranks, then pass 2.
         passes = pair_sums if search.comm is not None else both_passes
         out = passes(*points, search.pairs, search.reference, search.ghost_ids,
-                     search.limits, args)
+                     search.limits, search.planes, args)
         seconds, rebuilt = 0.0, False
         if not out[0]:  # the list is stale: extend or rebuild it, then sum
             t0 = time.perf_counter()
@@ -554,14 +564,15 @@ class RateEvaluation:
                                     particles.id)
             seconds = time.perf_counter() - t0
             out = passes(*points, search.pairs, search.reference, search.ghost_ids,
-                         search.limits, args)
+                         search.limits, search.planes, args)
         search.n_calls += 1
         pairs = search.pairs
         if search.comm is not None:
             _, acc, gs, fr, n_active = out
             acc, gs, n_active = _sum_over_ranks(search.comm, acc, gs, n_active)
-            results = finish(acc, gs, kin, stress, args,
-                             (fr, particles.n + pairs[2].shape[0], g.x.shape[0], pairs[3]))
+            reactions = (fr, particles.n + pairs[2].shape[0], g.x.shape[0], pairs[3],
+                         search.planes)
+            results = finish(acc, gs, kin, stress, args, reactions)
         else:
             _, results, n_active = out
         D, W, L, drho, dv, de, ev, bad, ghost_force = results

@@ -7,6 +7,7 @@ import numpy as np
 
 from . import integrate
 from .kernel import NU
+from .mirrors import plane_table
 from .neighbours import NeighbourSearch
 from .rates import RateEvaluation
 
@@ -34,13 +35,14 @@ class ParticleStage:
         opt = s.sph
 
         def evaluation():
-            search = NeighbourSearch(support=opt.support, skin=opt.skin, comm=model.comm)
+            search = NeighbourSearch(support=opt.support, skin=opt.skin, comm=model.comm,
+                                     planes=model.planes)
             return RateEvaluation(model.mode, opt, search)
 
         self.rates = evaluation()
         self.rates_plain = evaluation() if ghosts is not None else self.rates
         self.pairwise = s.sph_energy == "pairwise"
-        self.axisymmetric = model.mode == "axisymmetric"
+        self.planes = plane_table(model.mode, model.planes)
         self.nu = NU[model.mode]
         self.h_factor = float(s.h_factor)
         self.a = np.zeros((model.particles.n, 2))
@@ -61,7 +63,7 @@ class ParticleStage:
         return dt
 
     def predict(self, dt: float, dt_avg: float) -> None:
-        """v^{n+½}, the walls, x^{n+1} (rings reflected at the axis), in place; v^{n−½} kept
+        """v^{n+½}, the walls, x^{n+1} (reflected at the symmetry planes), in place; v^{n−½} kept
         in :attr:`v_old`. The walls' work is booked as ``particle_contact`` and
         ``particle_friction``, the work against gravity as ``particle_gravity``."""
         model = self.model
@@ -70,7 +72,7 @@ class ParticleStage:
             self.a = np.zeros((P.n, 2))
         self.v_old, (pushed, rubbed), lifted = integrate.predict(
             P.kin, self.a, model.particle_radius(), (float(dt), float(dt_avg)), model.walls,
-            model.gravity, self.axisymmetric)
+            model.gravity, self.planes)
         booked = model.ledger.particles
         booked["particle_contact"] += pushed
         booked["particle_friction"] += rubbed

@@ -2,9 +2,10 @@
 
 The NumPy statement of the rates (ALGORITHM.md §3.2, the package's former NumPy backend,
 simplified) is independent of the package's neighbour list: it builds the extended point
-set itself (real particles, their mirrors across r = 0, ghosts, mirrored ghosts; in
-axisymmetric mode every point is mirrored, since a mirror farther than κh from every real
-particle pairs with none), finds the active pairs |xᵢⱼ| < κ h_ij by brute force, sums the
+set itself (real particles, their mirrors across the symmetry planes (r = 0 in axisymmetric
+mode, and any others: every point on a plane's side is mirrored, and across each pair of
+perpendicular planes, since a mirror farther than κh from every real particle pairs with
+none), ghosts, mirrored ghosts), finds the active pairs |xᵢⱼ| < κ h_ij by brute force, sums the
 pair terms with ``np.bincount`` and finishes with the corrected derivative of eq. (1), the
 hoop terms and the axis blend.
 
@@ -30,6 +31,7 @@ from mpi4py import MPI
 
 from fesph_fenicsx.materials import STEEL, PointParameters
 from fesph_fenicsx.sph import GhostSet, NeighbourSearch, ParticleSet, SPHOptions, compute_rates
+from fesph_fenicsx.sph.mirrors import plane_table
 
 from . import oracle_numpy as ref
 
@@ -82,34 +84,51 @@ def point_fields(x, v, h, m, rho, p, q, sdev, c, mode, r_min_factor) -> dict:
     return {"x": x, "v": v, "h": h, "V": V, "rho": rho, "c": c, "s3": s3}
 
 
-def mirrored(f: dict) -> dict:
-    """The mirror images across r = 0: r, v_r and σ_rz change sign."""
-    out = dict(f)
-    for key, col in (("x", 0), ("v", 0), ("s3", 2)):
-        out[key] = f[key].copy()
-        out[key][:, col] *= -1.0
+def images(f: dict, planes: np.ndarray) -> list:
+    """The mirror images of the points of ``f`` across each plane (k, c, s) and each pair of
+    perpendicular planes, of the points on the planes' side: [(fields, sources, flips)]
+    where the coordinate and velocity component normal to a plane change sign, and σ_rz
+    with each reflection."""
+    sets = [(p,) for p in range(len(planes))]
+    sets += [(p, q) for p in range(len(planes)) for q in range(p + 1, len(planes))
+             if planes[p][0] != planes[q][0]]
+    out = []
+    for combo in sets:
+        keep = np.ones(f["x"].shape[0], dtype=bool)
+        img = {key: val.copy() for key, val in f.items()}
+        flips = [False, False]
+        for p in combo:
+            k, c, side = int(planes[p][0]), planes[p][1], planes[p][2]
+            keep &= side * (f["x"][:, k] - c) >= 0.0
+            img["x"][:, k] = 2.0 * c - img["x"][:, k]
+            img["v"][:, k] *= -1.0
+            img["s3"][:, 2] *= -1.0
+            flips[k] = not flips[k]
+        out.append(({key: val[keep] for key, val in img.items()}, np.flatnonzero(keep),
+                    flips))
     return out
 
 
-def extended_set(ps: ParticleSet, g: GhostSet | None, mode: str, opt: SPHOptions):
+def extended_set(ps: ParticleSet, g: GhostSet | None, mode: str, opt: SPHOptions,
+                 planes=()):
     """(fields of [real, mirrored real, ghost, mirrored ghost], n real, index of the first
-    ghost, number of ghosts)."""
+    ghost, number of ghosts, the ghosts' images [(sources, flips)])."""
+    table = plane_table(mode, planes)
     real = point_fields(ps.x, ps.v, ps.h, ps.m, ps.rho, ps.p, ps.q, ps.sdev, ps.c, mode,
                         opt.r_min_factor)
-    parts = [real]
-    if mode == "axisymmetric":
-        parts.append(mirrored(real))
+    parts = [real] + [f for f, _, _ in images(real, table)]
     first_ghost = sum(f["x"].shape[0] for f in parts)
-    ng = 0
+    ng, ghost_images = 0, []
     if g is not None:
         gf = point_fields(g.x, g.v, g.h, g.m, g.rho, g.p, g.q, g.sdev, g.c, mode,
                           opt.r_min_factor)
         parts.append(gf)
         ng = g.x.shape[0]
-        if mode == "axisymmetric":
-            parts.append(mirrored(gf))
+        for f, src, flips in images(gf, table):
+            parts.append(f)
+            ghost_images.append((src, flips))
     ext = {k: np.concatenate([f[k] for f in parts]) for k in real}
-    return ext, ps.n, first_ghost, ng
+    return ext, ps.n, first_ghost, ng, ghost_images
 
 
 def brute_force_pairs(x, h, n, support):
@@ -201,9 +220,11 @@ def apply_correction(G, A_inv):
     return np.einsum("nka,nab->nkb", G, A_inv)
 
 
-def reference_rates(ps: ParticleSet, g: GhostSet | None, mode: str, opt: SPHOptions) -> dict:
-    """The rates of the real particles and the ghosts' forces, in NumPy."""
-    e, n, first_ghost, ng = extended_set(ps, g, mode, opt)
+def reference_rates(ps: ParticleSet, g: GhostSet | None, mode: str, opt: SPHOptions,
+                    planes=()) -> dict:
+    """The rates of the real particles and the ghosts' forces, in NumPy, with the symmetry
+    planes ``planes`` (rows (k, c, s)) besides the axis."""
+    e, n, first_ghost, ng, ghost_images = extended_set(ps, g, mode, opt, planes)
     S, Fr, n_pairs = pair_sums(e, n, first_ghost, g is not None, ps.m, opt)
     axi, corrected = mode == "axisymmetric", opt.momentum_form == "corrected"
     x, v, h, rho = ps.x, ps.v, ps.h, ps.rho
@@ -236,9 +257,12 @@ def reference_rates(ps: ParticleSet, g: GhostSet | None, mode: str, opt: SPHOpti
         if not corrected:
             de = de + sig[:, 2, 2] * D[:, 2, 2] / rho
     ghost_force = Fr[first_ghost:first_ghost + ng].copy()
-    if axi and ng:  # a mirrored ghost's reaction folds back onto its ghost, r reflected
-        ghost_force[:, 0] -= Fr[first_ghost + ng:, 0]
-        ghost_force[:, 1] += Fr[first_ghost + ng:, 1]
+    at = first_ghost + ng
+    for src, flips in ghost_images:  # a mirror's reaction folds back onto its ghost, reflected
+        for a in range(2):
+            np.add.at(ghost_force[:, a], src, (-1.0 if flips[a] else 1.0)
+                      * Fr[at:at + src.size, a])
+        at += src.size
     return {"D": D, "W": W, "L": L, "drho_dt": drho, "dv_dt": dv, "de_dt": de,
             "de_visc_dt": S["ev"], "fallback": bad, "ghost_force": ghost_force,
             "n_pairs": n_pairs}
@@ -324,9 +348,32 @@ def test_rates_match_numpy(mode, form, with_ghosts, art):
     if with_ghosts:
         assert np.abs(want["ghost_force"]).max() > 0.0
         if mode == "axisymmetric":  # some mirrored ghost pairs with a real particle
-            e, n, first, ng = extended_set(sub, ghosts, mode, opt)
+            e, n, first, ng, _ = extended_set(sub, ghosts, mode, opt)
             _, j = brute_force_pairs(e["x"], e["h"], n, opt.support)
             assert (j >= first + ng).any()
+
+
+#: Symmetry planes for the block of :func:`make_block`: z = 0 below it (a roller_y group) and
+#: r = 12 DX beside it, the block on its low side (a roller_x group); the far particle lies
+#: past the second, so it has no image there.
+BLOCK_PLANES = np.array([[1.0, 0.0, 1.0], [0.0, 12 * DX, -1.0]])
+
+
+@pytest.mark.parametrize("form", ["symmetric", "corrected"])
+def test_rates_with_symmetry_planes_match_numpy(mode, form):
+    """With two symmetry planes besides the axis (BLOCK_PLANES: the block's particles near
+    z = 0, near r = 12 DX, and at the corners have single and double images, the ghosts
+    too), compute_rates equals the NumPy rates and ghost forces at RTOL."""
+    ps = make_block(mode, seed=4)
+    sub, ghosts = split_block(ps, cut=7 * DX)
+    opt = SPHOptions(momentum_form=form)
+    search = NeighbourSearch(support=opt.support, skin=opt.skin, planes=BLOCK_PLANES)
+    got = compute_rates(sub, mode, opt, ghosts, search)
+    assert_rates_close(got, reference_rates(sub, ghosts, mode, opt, BLOCK_PLANES))
+    rows = np.concatenate([search.mirror_real, search.mirror_ghost])
+    assert (rows[:, 2] >= 0).any()  # corner images (double reflections) are in the sums
+    used = set(rows[:, 1].tolist()) | set(rows[:, 2].tolist())
+    assert used >= set(range(len(search.planes)))  # every plane has images
 
 
 def test_artificial_stress_acts_in_tension_only():

@@ -117,36 +117,77 @@ def test_pairs_within_reach_of_new_points_equals_brute_force(extra):
         assert 0 < want[0].size
 
 
-def extended(x, xg, mr, mg):
-    """Real, mirrored real (r → −r), ghost, mirrored ghost positions."""
-    flip = np.array([-1.0, 1.0])
-    return np.concatenate([x, x[mr] * flip, xg, xg[mg] * flip])
+#: Symmetry planes (k, c, s) of the walk tests besides the axis: z = 0 below the points, and
+#: r = 2.1 cm beside them (the points on its low side; the far point lies past it).
+PLANES = np.array([[1.0, 0.0, 1.0], [0.0, 2.1e-2, -1.0]])
+
+
+def table(mode, planes):
+    """The planes of a list: the axis first in axisymmetric mode, then ``planes``."""
+    axis = [[0.0, 0.0, 1.0]] if mode == "axisymmetric" else []
+    return np.array(axis + [list(p) for p in planes], dtype=float).reshape(-1, 3)
+
+
+def image(x, row, planes):
+    """The positions of the points x reflected across the planes of an image row
+    (source, plane, second plane or −1)."""
+    y = np.array(x, dtype=float, copy=True)
+    for p in row[1:]:
+        if p >= 0:
+            k, c = int(planes[p][0]), planes[p][1]
+            y[..., k] = 2.0 * c - y[..., k]
+    return y
+
+
+def extended(x, xg, mr, mg, planes):
+    """Real, mirrored real, ghost, mirrored ghost positions (mr, mg: image rows)."""
+    return np.concatenate([x] + [image(x[r[0]], r, planes)[None] for r in mr]
+                          + [xg] + [image(xg[r[0]], r, planes)[None] for r in mg]
+                          ).reshape(-1, 2)
 
 
 def labels(x, xg, mr, mg):
-    """A label (kind, source index) per extended point, so that pair sets compare across
+    """A label (kind, image row) per extended point, so that pair sets compare across
     indexings."""
-    return ([("r", k) for k in range(x.shape[0])] + [("mr", int(k)) for k in mr]
-            + [("g", k) for k in range(xg.shape[0])] + [("mg", int(k)) for k in mg])
+    return ([("r", k) for k in range(x.shape[0])] + [("mr", tuple(int(v) for v in r))
+                                                     for r in mr]
+            + [("g", k) for k in range(xg.shape[0])] + [("mg", tuple(int(v) for v in r))
+                                                        for r in mg])
 
 
-def active_labels(x, h, xg, hg, mr, mg, i, j, support):
-    """The label pairs of the listed pairs (i, j) with |xᵢⱼ| < κ h_ij."""
-    xe, he = extended(x, xg, mr, mg), np.concatenate([h, h[mr], hg, hg[mg]])
+def active_labels(x, h, xg, hg, search, support):
+    """The label pairs of the listed pairs with |xᵢⱼ| < κ h_ij."""
+    mr, mg, planes = search.mirror_real, search.mirror_ghost, search.planes
+    i, j = search.pairs_i, search.pairs_j
+    xe = extended(x, xg, mr, mg, planes)
+    he = np.concatenate([h, h[mr[:, 0]], hg, hg[mg[:, 0]]])
     lab = labels(x, xg, mr, mg)
     d = xe[i] - xe[j]
     keep = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] < (support * 0.5 * (he[i] + he[j])) ** 2
     return {frozenset((lab[a], lab[b])) for a, b in zip(i[keep], j[keep])}
 
 
-def brute_labels(mode, x, h, xg, hg, support):
+def every_image(x, planes):
+    """The image rows of every point on each plane's side, across one plane and across each
+    pair of perpendicular planes."""
+    rows = []
+    for k in range(x.shape[0]):
+        on = [p for p in range(len(planes))
+              if planes[p][2] * (x[k, int(planes[p][0])] - planes[p][1]) >= 0.0]
+        for a in on:
+            rows.append((k, a, -1))
+            rows += [(k, a, b) for b in on if b > a and planes[a][0] != planes[b][0]]
+    return np.array(rows, dtype=np.int64).reshape(-1, 3)
+
+
+def brute_labels(mode, x, h, xg, hg, support, planes=()):
     """Brute force over real + every mirror + ghosts: the label pairs with a real side and
     |xᵢⱼ| < κ h_ij."""
-    n, ng = x.shape[0], xg.shape[0]
-    every = np.arange(n) if mode == "axisymmetric" else np.zeros(0, np.int64)
-    every_g = np.arange(ng) if mode == "axisymmetric" else np.zeros(0, np.int64)
-    xe = extended(x, xg, every, every_g)
-    he = np.concatenate([h, h[every], hg, hg[every_g]])
+    n = x.shape[0]
+    tab = table(mode, planes)
+    every, every_g = every_image(x, tab), every_image(xg, tab)
+    xe = extended(x, xg, every, every_g, tab)
+    he = np.concatenate([h, h[every[:, 0]], hg, hg[every_g[:, 0]]])
     lab = labels(x, xg, every, every_g)
     lim = support * 0.5 * (he[:n, None] + he[None, :])
     near = squared_distances(xe[:n], xe) < lim * lim
@@ -175,20 +216,20 @@ def test_neighbour_list_build_equals_brute_force(mode, comm):
     assert built
     mr, mg = search.mirror_real, search.mirror_ghost
     if mode == "axisymmetric":
-        np.testing.assert_array_equal(mr, np.flatnonzero(x[:, 0] < search.radius))
-        np.testing.assert_array_equal(mg, np.flatnonzero(xg[:, 0] < search.radius))
-        assert mr.size and mg.size
+        np.testing.assert_array_equal(mr[:, 0], np.flatnonzero(x[:, 0] < search.radius))
+        np.testing.assert_array_equal(mg[:, 0], np.flatnonzero(xg[:, 0] < search.radius))
+        assert mr.size and mg.size and (mr[:, 1:] == [0, -1]).all()
     else:
         assert mr.size == mg.size == 0
     hmax = max(h.max(), hg.max())
     margin = skin * support * hmax
-    reach = np.concatenate([support * h + margin, (support * h + margin)[mr],
-                            support * hg + margin, (support * hg + margin)[mg]])
-    xe = extended(x, xg, mr, mg)
+    reach = np.concatenate([support * h + margin, (support * h + margin)[mr[:, 0]],
+                            support * hg + margin, (support * hg + margin)[mg[:, 0]]])
+    xe = extended(x, xg, mr, mg, search.planes)
     want = reach_pairs(xe, reach, n)
     np.testing.assert_array_equal(search.pairs_i, want[0])
     np.testing.assert_array_equal(search.pairs_j, want[1])
-    first_ghost = n + mr.size
+    first_ghost = n + mr.shape[0]
     got = reach_pairs(xe, reach, n, split=(comm.rank, comm.size, first_ghost))
     np.testing.assert_array_equal(split.pairs_i, got[0])
     np.testing.assert_array_equal(split.pairs_j, got[1])
@@ -197,24 +238,25 @@ def test_neighbour_list_build_equals_brute_force(mode, comm):
     assert union == set(zip(want[0].tolist(), want[1].tolist()))
 
 
-def test_neighbour_list_keeps_every_active_pair_over_a_random_walk(mode):
+@pytest.mark.parametrize("planes", [(), PLANES], ids=["axis-only", "planes"])
+def test_neighbour_list_keeps_every_active_pair_over_a_random_walk(mode, planes):
     """Over a random walk of moves and growing smoothing lengths (a few particles of large
     h, many small ones growing), the list (reused or rebuilt) always holds every pair with
-    |xᵢⱼ| < κ h_ij of the brute force over real particles, every mirror and the ghosts;
-    it is reused on some steps and rebuilt on others."""
+    |xᵢⱼ| < κ h_ij of the brute force over real particles, every mirror (across the axis,
+    and with ``planes`` across each plane and at the corners) and the ghosts; it is reused
+    on some steps and rebuilt on others."""
     rng = np.random.default_rng(11)
     n, ng, L, support = 250, 40, 2.0e-2, 2.0
     x = rng.uniform(0.0, L, (n, 2))
     h = np.where(rng.uniform(size=n) < 0.1, 1.5e-3, 0.5e-3)
     xg, hg = rng.uniform(0.0, L, (ng, 2)), np.full(ng, 0.5e-3)
     gid = np.arange(ng)
-    search = NeighbourSearch(support=support, skin=0.2)
+    search = NeighbourSearch(support=support, skin=0.2, planes=planes)
     reused = 0
     for _ in range(20):
         reused += not search.update(x, h, mode, xg, hg, gid)
-        got = active_labels(x, h, xg, hg, search.mirror_real, search.mirror_ghost,
-                            search.pairs_i, search.pairs_j, support)
-        assert got == brute_labels(mode, x, h, xg, hg, support)
+        got = active_labels(x, h, xg, hg, search, support)
+        assert got == brute_labels(mode, x, h, xg, hg, support, planes)
         x = np.abs(x + rng.normal(0.0, 0.02e-3, x.shape))
         xg = np.abs(xg + rng.normal(0.0, 0.02e-3, xg.shape))
         grow = (rng.uniform(size=n) < 0.2) & (h < 1e-3)

@@ -23,7 +23,7 @@ def listed_pairs(search: NeighbourSearch, x, h, xg, hg):
     list's extended indexing, and the extended positions."""
     mr, mg = search.mirror_real, search.mirror_ghost
     x, xg = (np.ascontiguousarray(a, dtype=np.float64) for a in (x, xg))
-    xe = extended_points(x, xg, mr, mg)
+    xe = extended_points(x, xg, mr, mg, search.planes)
     he = extended_values(np.ascontiguousarray(h, float), np.ascontiguousarray(hg, float), mr,
                          mg)
     i, j = search.pairs_i, search.pairs_j
@@ -34,8 +34,9 @@ def listed_pairs(search: NeighbourSearch, x, h, xg, hg):
 
 def labels(search: NeighbourSearch, n: int, ng: int, i, j) -> set:
     """Extended indices → (kind, source) labels, so pair sets compare across indexings."""
-    lab = ([("r", k) for k in range(n)] + [("mr", int(k)) for k in search.mirror_real]
-           + [("g", k) for k in range(ng)] + [("mg", int(k)) for k in search.mirror_ghost])
+    lab = ([("r", k) for k in range(n)] + [("mr", int(k)) for k in search.mirror_real[:, 0]]
+           + [("g", k) for k in range(ng)]
+           + [("mg", int(k)) for k in search.mirror_ghost[:, 0]])
     return {frozenset((lab[a], lab[b])) for a, b in zip(i, j)}
 
 
