@@ -68,7 +68,9 @@ class Settings:
         sph_energy: how particles integrate their internal energy: "pairwise" (the rate of
             the symmetric momentum form, which conserves total energy with it) or
             "constitutive" (σ:D/ρ from the corrected D, as FE cells do, plus the viscous
-            heating). See benchmarks/MEASUREMENTS.md for the choice.
+            heating). See benchmarks/MEASUREMENTS.md for the choice. With
+            ``sph.momentum_form = "adjoint"`` take "constitutive": its forces are the exact
+            adjoint of that σ:D.
     """
 
     method: str = "fe"

@@ -55,6 +55,28 @@ def dw_shape(q):  # pragma: no cover
 
 
 @kernel
+def grad_w(x0, x1, r2, hk, kappa):  # pragma: no cover
+    """∇ᵢWᵢⱼ of the cubic B-spline with support κ h_ij (h = κ h_ij/2) at xᵢⱼ = (x0, x1),
+    |xᵢⱼ|² = r2 > 0, 1/m³."""
+    r = math.sqrt(r2)
+    h = 0.5 * kappa * hk
+    f = SIGMA_2D / (h * h * h) * dw_shape(r / h) / r
+    return f * x0, f * x1
+
+
+@kernel
+def correction_inverse(a00, a01, a10, a11, cond_tol):  # pragma: no cover
+    """A⁻¹ of a 2×2 correction matrix (paper eq. 1) as (i00, i01, i10, i11), or the identity
+    (the uncorrected sum) where ‖A‖_F < 1e-8 or |det A| / (½‖A‖_F²) < cond_tol; and
+    whether it fell back."""
+    det = a00 * a11 - a01 * a10
+    fro2 = a00 * a00 + a01 * a01 + a10 * a10 + a11 * a11
+    if fro2 > 1.0e-16 and abs(det) >= cond_tol * 0.5 * fro2:
+        return (a11 / det, -a01 / det, -a10 / det, a00 / det), False
+    return (1.0, 0.0, 0.0, 1.0), True
+
+
+@kernel
 def eq2(h0, rho0, rho, nu):  # pragma: no cover
     """Paper eq. (2): h = h₀ (ρ₀/ρ)^(1/ν), m."""
     ratio = rho0 / rho

@@ -14,6 +14,9 @@ are one call, :func:`both_passes`):
 2. :func:`finish`: per particle the corrected velocity gradient L = G A⁻¹ of eq. (1)
    (:func:`corrected_gradient`), D, W, the hoop terms (axisymmetric), continuity and the
    momentum and energy rates.
+3. In the adjoint momentum form, :func:`adjoint_pass`: the stress forces, the exact adjoint
+   of L, from every point's A⁻¹ (a second loop over the same pairs, and a second sum over
+   the ranks; :mod:`~fesph_fenicsx.sph.adjoint`).
 
 Kernel arguments (:mod:`fesph_fenicsx.jit`): the particles' ``kin = (x, v, h, m)`` and
 ``stress = (ρ, p, q, s)`` (:class:`~fesph_fenicsx.sph.particles.ParticleSet`), their sound
@@ -36,7 +39,8 @@ import numpy.typing as npt
 from ..constitutive import point_sound_speed
 from ..jit import kernel
 from ..materials import PointParameters
-from .kernel import SIGMA_2D, check_mode, dw_shape, w_shape
+from .adjoint import force_loop, stress_tensors
+from .kernel import check_mode, correction_inverse, grad_w, w_shape
 from .mirrors import image_flips, image_position
 from .neighbours import NeighbourSearch, list_stale
 from .particles import GhostSet, ParticleSet, no_ghosts
@@ -48,6 +52,9 @@ _TWO_PI = 2.0 * math.pi
 #: viscous force (2), stress work, viscous heating.
 _A, _GV, _FS, _FV, _ES, _EV = 0, 4, 8, 10, 12, 13
 N_SUMS = 14
+#: The momentum forms (SPHOptions.momentum_form); the kernels take the index.
+MOMENTUM_FORMS = ("symmetric", "corrected", "adjoint")
+_CORRECTED, _ADJOINT = 1, 2
 
 
 @dataclass(frozen=True)
@@ -56,8 +63,12 @@ class SPHOptions:
 
     Attributes:
         momentum_form: ``"symmetric"``: dvᵢ/dt = Σⱼ m′ⱼ(σᵢ/ρᵢ² + σⱼ/ρⱼ² − Πᵢⱼ I)·∇ᵢWᵢⱼ
-            (+ hoop terms), momentum-conserving; ``"corrected"``: dvᵢ/dt = (∇·σ)ᵢ/ρᵢ with
-            the corrected derivative of eq. (1) applied to σⱼ − σᵢ (+ hoop + viscosity).
+            (+ hoop terms), momentum-conserving in plane strain; ``"corrected"``:
+            dvᵢ/dt = (∇·σ)ᵢ/ρᵢ with the corrected derivative of eq. (1) applied to σⱼ − σᵢ
+            (+ hoop + viscosity); ``"adjoint"``: the forces that are the adjoint of eq. (1)'s
+            velocity gradient in ring variables (:mod:`~fesph_fenicsx.sph.adjoint`), with
+            Monaghan's viscosity in ring masses, conserving momentum in both geometry modes
+            and, with the energy σ:D/ρ, energy (no axis blend, no artificial stress).
             Default symmetric: ALGORITHM.md §3.2 reports the corrected form unstable in the
             Taylor case 1–2 µs after impact.
         alpha, beta: Monaghan viscosity coefficients α and β, 1 (§2.3 [choice] 1 and 2).
@@ -84,7 +95,7 @@ class SPHOptions:
             (benchmarks/MEASUREMENTS.md).
     """
 
-    momentum_form: Literal["symmetric", "corrected"] = "symmetric"
+    momentum_form: Literal["symmetric", "corrected", "adjoint"] = "symmetric"
     alpha: float = 1.0  # 1
     beta: float = 2.0  # 1
     eps_visc: float = 0.01  # 1
@@ -98,9 +109,12 @@ class SPHOptions:
     art_q0: float = 1.0 / 1.5  # 1, reference spacing / h of the artificial stress
 
     def __post_init__(self) -> None:
-        if self.momentum_form not in ("symmetric", "corrected"):
-            raise ValueError("SPHOptions: field 'momentum_form' must be 'symmetric' or "
-                             f"'corrected', got {self.momentum_form!r}")
+        if self.momentum_form not in MOMENTUM_FORMS:
+            raise ValueError(f"SPHOptions: field 'momentum_form' must be one of "
+                             f"{MOMENTUM_FORMS}, got {self.momentum_form!r}")
+        if self.momentum_form == "adjoint" and self.artificial_stress > 0.0:
+            raise ValueError("SPHOptions: field 'artificial_stress' is for the symmetric "
+                             "momentum form; the adjoint form has none (set it to 0)")
         for name in ("alpha", "beta", "skin", "ghost_skin", "artificial_stress", "axis_blend"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0.0):
@@ -119,11 +133,12 @@ class SPHOptions:
 
     def kernel_args(self, mode: str) -> tuple:
         """The ``opt`` tuple of the compiled rates: (axisymmetric, r_min_factor, κ, α, β, ε,
-        corrected form, axis_blend, cond_tol, artificial stress ε, W(Δp) shape)."""
+        momentum form (its index in :data:`MOMENTUM_FORMS`), axis_blend, cond_tol,
+        artificial stress ε, W(Δp) shape)."""
         wq0 = float(w_shape(self.art_q0)) if self.artificial_stress > 0.0 else 0.0
         return (mode == "axisymmetric", float(self.r_min_factor), float(self.support),
                 float(self.alpha), float(self.beta), float(self.eps_visc),
-                self.momentum_form == "corrected", float(self.axis_blend),
+                MOMENTUM_FORMS.index(self.momentum_form), float(self.axis_blend),
                 float(self.cond_tol), float(self.artificial_stress), wq0)
 
 
@@ -189,15 +204,17 @@ def artificial_stress(s0, s1, s2, rho, eps):  # pragma: no cover
 def extended_fields(pts, gh, mirrors, planes, opt):  # pragma: no cover
     """The points of the sums in the extended indexing, one row each: (x0, x1, h, V, m′,
     ρ, c, v0, v1, σ_rr/ρ², σ_zz/ρ², σ_rz/ρ²) and the in-plane stress (σ_rr, σ_zz, σ_rz)
-    with q, and the artificial stress (zeros when off). V is the planar volume (ring:
-    m/(2π max(r, f h) ρ)), m′ = ρV. A mirror (``mirrors`` = (mr, mg), image rows of the
+    with q, and the artificial stress (zeros when off), and w = m/ρ (column 12). V is the
+    planar volume (ring: m/(2π max(r, f h) ρ)), m′ = ρV; in the adjoint form columns 4, 5
+    and 9–11 hold m, η = m/V and zeros instead (the first pass then sums only A, L and the
+    ring-mass viscosity). A mirror (``mirrors`` = (mr, mg), image rows of the
     ``planes``) is its source reflected: the coordinate and velocity component normal to
     each of its planes change sign, and σ_rz with one reflection."""
     mr, mg = mirrors
-    axi, r_min_factor, art_eps = opt[0], opt[1], opt[9]
+    axi, r_min_factor, art_eps, adjoint = opt[0], opt[1], opt[9], opt[6] == _ADJOINT
     n, nmr, ng, nmg = pts[0].shape[0], mr.shape[0], gh[0].shape[0], mg.shape[0]
     ne = n + nmr + ng + nmg
-    pt = np.empty((ne, 12))
+    pt = np.empty((ne, 13))
     se = np.empty((ne, 3))
     art = np.zeros((ne if art_eps > 0.0 else 1, 3))
     for part in range(2):
@@ -214,6 +231,9 @@ def extended_fields(pts, gh, mirrors, planes, opt):  # pragma: no cover
             pt[k, 0], pt[k, 1], pt[k, 2], pt[k, 3] = x[i, 0], x[i, 1], h[i], V
             pt[k, 4], pt[k, 5], pt[k, 6], pt[k, 7], pt[k, 8] = rho[i] * V, rho[i], c[i], \
                 v[i, 0], v[i, 1]
+            pt[k, 12] = m[i] / rho[i]
+            if adjoint:
+                pt[k, 4], pt[k, 5] = m[i], m[i] / V
         for j in range(mir.shape[0]):  # mirrors: reflected across their planes
             k, src = km + j, k0 + mir[j, 0]
             f0, f1 = image_flips(mir[j], planes)
@@ -226,20 +246,12 @@ def extended_fields(pts, gh, mirrors, planes, opt):  # pragma: no cover
     for k in range(ne):
         r2 = pt[k, 5] * pt[k, 5]
         pt[k, 9], pt[k, 10], pt[k, 11] = se[k, 0] / r2, se[k, 1] / r2, se[k, 2] / r2
+        if adjoint:
+            pt[k, 9] = pt[k, 10] = pt[k, 11] = 0.0
         if art_eps > 0.0:
             art[k, 0], art[k, 1], art[k, 2] = artificial_stress(se[k, 0], se[k, 1], se[k, 2],
                                                                 pt[k, 5], art_eps)
     return pt, se, art
-
-
-@kernel
-def grad_w(x0, x1, r2, hk, kappa):  # pragma: no cover
-    """∇ᵢWᵢⱼ of the cubic B-spline with support κ h_ij (h = κ h_ij/2) at xᵢⱼ = (x0, x1),
-    |xᵢⱼ|² = r2 > 0, 1/m³."""
-    r = math.sqrt(r2)
-    h = 0.5 * kappa * hk
-    f = SIGMA_2D / (h * h * h) * dw_shape(r / h) / r
-    return f * x0, f * x1
 
 
 @kernel
@@ -305,7 +317,7 @@ def pair_loop(pi, pj, n, fields, opt, mring, first_ghost, acc, gs, fr):  # pragm
     the fields and sums of particle i stay in registers over its run of pairs (a per-pair
     function that reads them cost 25 % more; benchmarks/MEASUREMENTS.md)."""
     pt, se, art = fields
-    kappa, corrected, reaction = opt[2], opt[6], mring.shape[0] > 0
+    kappa, corrected, reaction = opt[2], opt[6] == _CORRECTED, mring.shape[0] > 0
     if pi.shape[0] == 0:
         return 0
     n_active, a = 0, -1
@@ -406,18 +418,6 @@ def pair_sums(kin, stress, c, mat, gkin, gstress, gc, gids, pairs, ref, ids0, li
 
 
 @kernel
-def correction_inverse(a00, a01, a10, a11, cond_tol):  # pragma: no cover
-    """A⁻¹ of a 2×2 correction matrix (paper eq. 1) as (i00, i01, i10, i11), or the identity
-    (the uncorrected sum) where ‖A‖_F < 1e-8 or |det A| / (½‖A‖_F²) < cond_tol; and
-    whether it fell back."""
-    det = a00 * a11 - a01 * a10
-    fro2 = a00 * a00 + a01 * a01 + a10 * a10 + a11 * a11
-    if fro2 > 1.0e-16 and abs(det) >= cond_tol * 0.5 * fro2:
-        return (a11 / det, -a01 / det, -a10 / det, a00 / det), False
-    return (1.0, 0.0, 0.0, 1.0), True
-
-
-@kernel
 def corrected_gradient(g0, g1, inv):  # pragma: no cover
     """The corrected gradient of one field (paper eq. 1), ∂f/∂x^β = Σ_α G^α A⁻¹_αβ, from its
     sums G^β = Σⱼ Vⱼ (fⱼ − fᵢ) ∂Wᵢⱼ/∂x^β and ``inv`` = :func:`correction_inverse`: exact
@@ -444,7 +444,7 @@ def finish(acc, gs, kin, stress, opt, reactions):  # pragma: no cover
     ghosts, planes))."""
     x, v, h = kin[0], kin[1], kin[2]
     rho, p, q, sdev = stress
-    axi, r_min_factor, corrected, cond_tol = opt[0], opt[1], opt[6], opt[8]
+    axi, r_min_factor, form, cond_tol = opt[0], opt[1], opt[6], opt[8]
     n = x.shape[0]
     D, W = np.zeros((n, 3, 3)), np.zeros((n, 3, 3))
     L, drho, dv, de = np.empty((n, 2, 2)), np.empty(n), np.empty((n, 2)), np.empty(n)
@@ -458,23 +458,30 @@ def finish(acc, gs, kin, stress, opt, reactions):  # pragma: no cover
                 D[a, k, b] = 0.5 * (L[a, k, b] + L[a, b, k])
                 W[a, k, b] = 0.5 * (L[a, k, b] - L[a, b, k])
         r_eff = max(x[a, 0], r_min_factor * h[a])
-        if axi:
+        if axi and form == _ADJOINT:  # the rate whose adjoint is the hoop force below
+            D[a, 2, 2] = v[a, 0] / r_eff
+        elif axi:
             D[a, 2, 2] = _hoop_rate(v[a, 0] / r_eff, D[a, 0, 0], x[a, 0], h[a], opt)
         drho[a] = -rho[a] * (D[a, 0, 0] + D[a, 1, 1] + D[a, 2, 2])
         ptot = p[a] + q[a]
         s_rr, s_tt = sdev[a, 0, 0] - ptot, sdev[a, 2, 2] - ptot
         s_rz = sdev[a, 0, 1]
-        if corrected:  # ∂(σ_rr, σ_zz, σ_rz)/∂(r, z) by eq. (1)
+        sD = 0.0
+        for k in range(3):
+            for b in range(3):
+                sD += (sdev[a, k, b] - (ptot if k == b else 0.0)) * D[a, k, b]
+        if form == _CORRECTED:  # ∂(σ_rr, σ_zz, σ_rz)/∂(r, z) by eq. (1)
             drr_r = corrected_gradient(gs[a, 0], gs[a, 1], inv)[0]
             dzz_z = corrected_gradient(gs[a, 2], gs[a, 3], inv)[1]
             drz_r, drz_z = corrected_gradient(gs[a, 4], gs[a, 5], inv)
             dv[a, 0] = (drr_r + drz_z) / rho[a] + acc[a, _FV]
             dv[a, 1] = (drz_r + dzz_z) / rho[a] + acc[a, _FV + 1]
-            sD = 0.0
-            for k in range(3):
-                for b in range(3):
-                    sD += (sdev[a, k, b] - (ptot if k == b else 0.0)) * D[a, k, b]
             de[a] = sD / rho[a] + acc[a, _EV]
+        elif form == _ADJOINT:  # the stress forces come from the second pass (adjoint.py)
+            dv[a, 0] = acc[a, _FV] - (s_tt / (rho[a] * r_eff) if axi else 0.0)
+            dv[a, 1] = acc[a, _FV + 1]
+            de[a] = sD / rho[a] + acc[a, _EV]
+            continue
         else:
             dv[a, 0] = acc[a, _FS] + acc[a, _FV]
             dv[a, 1] = acc[a, _FS + 1] + acc[a, _FV + 1]
@@ -482,17 +489,18 @@ def finish(acc, gs, kin, stress, opt, reactions):  # pragma: no cover
         if axi:
             dv[a, 0] += (s_rr - s_tt) / (rho[a] * r_eff)
             dv[a, 1] += s_rz / (rho[a] * r_eff)
-            if not corrected:
+            if form != _CORRECTED:
                 de[a] += s_tt * D[a, 2, 2] / rho[a]  # the hoop rate the stress sees
     return D, W, L, drho, dv, de, acc[:, _EV].copy(), bad, ghost_forces(*reactions)
 
 
 @kernel
 def both_passes(kin, stress, c, mat, gkin, gstress, gc, gids, pairs, ref, ids0, limits,
-                planes, opt):  # pragma: no cover
-    """:func:`pair_sums` then :func:`finish`, for a list whose pairs are all this rank's
-    (nothing to add over ranks in between): (ok, the results of :func:`finish`, active
-    pairs); ok False, and nothing computed, when the list is stale."""
+                planes, opt, forces):  # pragma: no cover
+    """:func:`pair_sums` then :func:`finish` (and in the adjoint form, with ``forces``, the
+    second pass), for a list whose pairs are all this rank's (nothing to add over ranks in
+    between): (ok, the results of :func:`finish`, active pairs); ok False, and nothing
+    computed, when the list is stale."""
     ok, acc, gs, fr, n_active = pair_sums(kin, stress, c, mat, gkin, gstress, gc, gids,
                                           pairs, ref, ids0, limits, planes, opt)
     if not ok:
@@ -500,7 +508,39 @@ def both_passes(kin, stress, c, mat, gkin, gstress, gc, gids, pairs, ref, ids0, 
         return False, (t, t, np.zeros((0, 2, 2)), np.zeros(0), v, np.zeros(0), np.zeros(0),
                        np.zeros(0, dtype=np.bool_), v), 0
     reactions = (fr, kin[0].shape[0] + pairs[2].shape[0], gkin[0].shape[0], pairs[3], planes)
-    return True, finish(acc, gs, kin, stress, opt, reactions), n_active
+    results = finish(acc, gs, kin, stress, opt, reactions)
+    if opt[6] == _ADJOINT and forces:
+        second = adjoint_pass(kin + stress + (c,), gkin + gstress + (gc,), pairs, acc, planes,
+                              opt)
+        results = add_adjoint(results, second, kin[3], reactions)
+    return True, results, n_active
+
+
+@kernel
+def adjoint_pass(pts, gpts, pairs, acc, planes, opt):  # pragma: no cover
+    """The adjoint form's second pass (:mod:`~fesph_fenicsx.sph.adjoint`) over this rank's
+    ``pairs``, with A from the first pass's sums ``acc`` (added over the ranks): (F (n, 2),
+    N; the ghosts' work on the particles (n), W; the reactions on the extended points, N)."""
+    n = pts[0].shape[0]
+    mirrors = (pairs[2], pairs[3])
+    pt, se, _ = extended_fields(pts, gpts, mirrors, planes, opt)
+    T = stress_tensors(pt, se, acc, n, mirrors, planes, opt[8])
+    return force_loop((pairs[0], pairs[1]), n, pt, T, n + pairs[2].shape[0], opt[2])
+
+
+@kernel
+def add_adjoint(results, second, m, reactions):  # pragma: no cover
+    """The results of :func:`finish` with the second pass's forces, ghost work (into e and
+    the extra heating) and ghost reactions (``reactions`` as for :func:`finish`) added."""
+    D, W, L, drho, dv, de, ev, bad, gf = results
+    F, work, fr = second
+    for a in range(m.shape[0]):
+        dv[a, 0] += F[a, 0] / m[a]
+        dv[a, 1] += F[a, 1] / m[a]
+        de[a] += work[a] / m[a]
+        ev[a] += work[a] / m[a]
+    gf2 = ghost_forces(fr, reactions[1], reactions[2], reactions[3], reactions[4])
+    return D, W, L, drho, dv, de, ev, bad, gf + gf2
 
 
 @kernel
@@ -542,9 +582,11 @@ class RateEvaluation:
         self._args = self.options.kernel_args(mode)
 
     def __call__(self, particles: ParticleSet, ghosts: GhostSet | None = None,
-                 par: PointParameters | None = None) -> Rates:
+                 par: PointParameters | None = None, forces: bool = True) -> Rates:
         """The rates (see :func:`compute_rates`). Collective when the list splits the pairs
-        over ranks."""
+        over ranks. Without ``forces`` the adjoint form skips its second pass: then
+        ``dv_dt`` holds only the viscous and hoop terms, and the ghosts' forces and work
+        only those of the viscosity (for an evaluation that needs D and W only)."""
         search, args = self.search, self._args
         g = no_ghosts() if ghosts is None else ghosts
         mat = par.table if par is not None else _NO_PARAMETERS
@@ -555,8 +597,9 @@ class RateEvaluation:
         points = (kin, stress, c, mat, g.kin, g.stress, g.c, g.ids)
         # The pairs split over ranks: pass 1 here, its sums added over the ranks, then pass 2.
         passes = pair_sums if search.comm is not None else both_passes
+        extra = () if search.comm is not None else (bool(forces),)
         out = passes(*points, search.pairs, search.reference, search.ghost_ids,
-                     search.limits, search.planes, args)
+                     search.limits, search.planes, args, *extra)
         seconds, rebuilt = 0.0, False
         if not out[0]:  # the list is stale: extend or rebuild it, then sum
             t0 = time.perf_counter()
@@ -564,7 +607,7 @@ class RateEvaluation:
                                     particles.id)
             seconds = time.perf_counter() - t0
             out = passes(*points, search.pairs, search.reference, search.ghost_ids,
-                         search.limits, search.planes, args)
+                         search.limits, search.planes, args, *extra)
         search.n_calls += 1
         pairs = search.pairs
         if search.comm is not None:
@@ -573,6 +616,11 @@ class RateEvaluation:
             reactions = (fr, particles.n + pairs[2].shape[0], g.x.shape[0], pairs[3],
                          search.planes)
             results = finish(acc, gs, kin, stress, args, reactions)
+            if args[6] == _ADJOINT and forces:
+                F, work, fr2 = adjoint_pass(kin + stress + (c,), g.kin + g.stress + (g.c,),
+                                            pairs, acc, search.planes, args)
+                F, work = _sum_forces(search.comm, F, work)
+                results = add_adjoint(results, (F, work, fr2), kin[3], reactions)
         else:
             _, results, n_active = out
         D, W, L, drho, dv, de, ev, bad, ghost_force = results
@@ -593,7 +641,8 @@ def compute_rates(particles: ParticleSet, mode: str, options: SPHOptions | None 
     Momentum, ``options.momentum_form``: symmetric, dvᵢ/dt = Σⱼ m′ⱼ(σᵢ/ρᵢ² + σⱼ/ρⱼ² −
     Πᵢⱼ I)·∇ᵢWᵢⱼ; corrected, dvᵢ/dt = (∇·σ)ᵢ/ρᵢ − Σⱼ m′ⱼ Πᵢⱼ ∇ᵢWᵢⱼ with ∇σ from eq. (1) on
     σⱼ − σᵢ; axisymmetric both add a_r += (σ_rr − σ_θθ)/(ρr), a_z += σ_rz/(ρr), σ = −(p + q)I
-    + s.
+    + s; adjoint, Fᵢ = Σⱼ (Vⱼ Tᵢ + Vᵢ Tⱼ)∇ᵢWᵢⱼ with T = wσA⁻ᵀ and the radial hoop force
+    −wσ_θθ/r (:mod:`~fesph_fenicsx.sph.adjoint`: a second pass over the pairs).
 
     Args:
         particles: the real particles; their ``c`` gets the bulk sound speed.
@@ -614,6 +663,15 @@ def compute_rates(particles: ParticleSet, mode: str, options: SPHOptions | None 
 
 #: A parameter table of no point: the rates then take the particles' sound speeds as they are.
 _NO_PARAMETERS = np.zeros((8, 0))
+
+
+def _sum_forces(comm, F, work):
+    """Collective. The adjoint pass's forces and ghost work of every rank added."""
+    from mpi4py import MPI
+
+    flat = np.concatenate([F.ravel(), work])
+    comm.Allreduce(MPI.IN_PLACE, flat, op=MPI.SUM)
+    return flat[:F.size].reshape(F.shape), flat[F.size:]
 
 
 def _sum_over_ranks(comm, acc, gs, n_active):

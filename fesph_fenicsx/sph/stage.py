@@ -80,11 +80,13 @@ class ParticleStage:
 
     def _evaluate(self, for_momentum: bool):
         """Collective. The rates at the particles' current state, with the ghosts of this
-        evaluation; returns (rates, ghosts)."""
+        evaluation; returns (rates, ghosts). The update's evaluation needs no stress forces,
+        only the ghosts' share of the work when there are ghosts."""
         model = self.model
         g = self.ghosts.ghosts(for_momentum) if self.ghosts is not None else None
         evaluation = self.rates if g is not None or self.ghosts is None else self.rates_plain
-        rates = evaluation(model.particles, g, model.particle_parameters())
+        rates = evaluation(model.particles, g, model.particle_parameters(),
+                           forces=for_momentum or g is not None)
         model.timers.add("neighbours", rates.seconds_neighbours, int(rates.rebuilt))
         return rates, g
 

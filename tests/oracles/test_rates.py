@@ -75,13 +75,14 @@ def artificial_stress(s3, rho, eps):
 
 
 def point_fields(x, v, h, m, rho, p, q, sdev, c, mode, r_min_factor) -> dict:
-    """Per point: x, v, h, planar volume V (ring m/(2π max(r, f h) ρ)), ρ, c and the
-    in-plane Cauchy stress (rr, zz, rz) with q."""
+    """Per point: x, v, h, planar volume V (ring m/(2π max(r, f h) ρ)), ρ, c, the
+    in-plane Cauchy stress (rr, zz, rz) with q, the (ring) mass m and volume w = m/ρ."""
     r = np.maximum(x[:, 0], r_min_factor * h)
     V = m / (2.0 * np.pi * r * rho) if mode == "axisymmetric" else m / rho
     ptot = p + q
     s3 = np.stack([sdev[:, 0, 0] - ptot, sdev[:, 1, 1] - ptot, sdev[:, 0, 1]], axis=1)
-    return {"x": x, "v": v, "h": h, "V": V, "rho": rho, "c": c, "s3": s3}
+    return {"x": x, "v": v, "h": h, "V": V, "rho": rho, "c": c, "s3": s3, "m": m,
+            "w": m / rho}
 
 
 def images(f: dict, planes: np.ndarray) -> list:
@@ -109,14 +110,22 @@ def images(f: dict, planes: np.ndarray) -> list:
     return out
 
 
+def reflected(T, flips):
+    """Tensors (k, 2, 2) reflected across the coordinates ``flips``: T_ab → s_a s_b T_ab."""
+    s = np.array([-1.0 if f else 1.0 for f in flips])
+    return T * s[None, :, None] * s[None, None, :]
+
+
 def extended_set(ps: ParticleSet, g: GhostSet | None, mode: str, opt: SPHOptions,
                  planes=()):
     """(fields of [real, mirrored real, ghost, mirrored ghost], n real, index of the first
-    ghost, number of ghosts, the ghosts' images [(sources, flips)])."""
+    ghost, number of ghosts, the images [(sources, flips)] of the real points, of the
+    ghosts)."""
     table = plane_table(mode, planes)
     real = point_fields(ps.x, ps.v, ps.h, ps.m, ps.rho, ps.p, ps.q, ps.sdev, ps.c, mode,
                         opt.r_min_factor)
-    parts = [real] + [f for f, _, _ in images(real, table)]
+    real_images = images(real, table)
+    parts = [real] + [f for f, _, _ in real_images]
     first_ghost = sum(f["x"].shape[0] for f in parts)
     ng, ghost_images = 0, []
     if g is not None:
@@ -128,7 +137,7 @@ def extended_set(ps: ParticleSet, g: GhostSet | None, mode: str, opt: SPHOptions
             parts.append(f)
             ghost_images.append((src, flips))
     ext = {k: np.concatenate([f[k] for f in parts]) for k in real}
-    return ext, ps.n, first_ghost, ng, ghost_images
+    return ext, ps.n, first_ghost, ng, ([(s, f) for _, s, f in real_images], ghost_images)
 
 
 def brute_force_pairs(x, h, n, support):
@@ -155,6 +164,9 @@ def pair_sums(e, n, first_ghost, with_ghosts, mass, opt):
         return np.bincount(idx, weights=np.concatenate([wi, wj]), minlength=ne)[:n]
 
     V, mp = e["V"], e["rho"] * e["V"]  # planar volume and planar mass m′ = ρV
+    rho_v = e["rho"]  # the density of the viscosity
+    if opt.momentum_form == "adjoint":  # ring masses and η = m/V
+        mp, rho_v = e["m"], e["m"] / e["V"]
     Vi, Vj, mi, mj = V[i], V[j], mp[i], mp[j]
     dv = e["v"][j] - e["v"][i]
     S = {"A": np.empty((n, 2, 2)), "Gv": np.empty((n, 2, 2)), "Gs": np.empty((n, 3, 2))}
@@ -175,7 +187,7 @@ def pair_sums(e, n, first_ghost, with_ghosts, mass, opt):
     r2 = (dx * dx).sum(axis=1)
     mu = np.where(vx < 0.0, hij * vx / (r2 + opt.eps_visc * hij * hij), 0.0)
     Pi = ((-opt.alpha * 0.5 * (e["c"][i] + e["c"][j]) * mu + opt.beta * mu * mu)
-          / (0.5 * (e["rho"][i] + e["rho"][j])))
+          / (0.5 * (rho_v[i] + rho_v[j])))
     # T = σᵢ/ρᵢ² + σⱼ/ρⱼ² (+ Monaghan's artificial stress), in-plane
     rho2 = e["rho"] ** 2
     T = e["s3"][i] / rho2[i, None] + e["s3"][j] / rho2[j, None]
@@ -185,6 +197,8 @@ def pair_sums(e, n, first_ghost, with_ghosts, mass, opt):
         T = T + (art[i] + art[j]) * fn[:, None]
     Tg = np.stack([T[:, 0] * g[:, 0] + T[:, 2] * g[:, 1], T[:, 2] * g[:, 0] + T[:, 1] * g[:, 1]],
                   axis=1)
+    if opt.momentum_form == "adjoint":  # the stress forces come from adjoint_forces
+        Tg = np.zeros_like(Tg)
     S["Fs"] = np.stack([scatter(mj * Tg[:, a], -mi * Tg[:, a]) for a in range(2)], axis=1)
     S["Fv"] = np.stack([scatter(-mj * Pi * g[:, a], mi * Pi * g[:, a]) for a in range(2)],
                        axis=1)
@@ -200,6 +214,41 @@ def pair_sums(e, n, first_ghost, with_ghosts, mass, opt):
         S["es"] = S["es"] + np.bincount(i[far], weights=(mj * w_es)[far], minlength=ne)[:n]
         S["ev"] = S["ev"] + np.bincount(i[far], weights=(mj * w_ev)[far], minlength=ne)[:n]
     return S, Fr, i.size
+
+
+def adjoint_forces(e, n, first_ghost, ng, image_sets, A_inv, support):
+    """The adjoint form's forces (module adjoint): T = w σ A⁻ᵀ per extended point (a
+    mirror's its source's reflected, a ghost's with A = I), Fᵢ = Σⱼ (Vⱼ Tᵢ + Vᵢ Tⱼ) ∇ᵢWᵢⱼ
+    over the brute-force pairs, the reactions on the ghosts, and the work of the ghosts'
+    terms Vᵢ Tⱼ ∇W on the particles: (F (n, 2), reactions (ne, 2), work (n))."""
+    s3, w = e["s3"], e["w"]
+    sig = np.stack([np.stack([s3[:, 0], s3[:, 2]], 1), np.stack([s3[:, 2], s3[:, 1]], 1)], 1)
+    inv = np.repeat(np.eye(2)[None], s3.shape[0], axis=0)
+    inv[:n] = A_inv
+    T = w[:, None, None] * np.einsum("kac,kbc->kab", sig, inv)
+    real_images, ghost_images = image_sets
+    at = n
+    for group, base in ((real_images, 0), (ghost_images, first_ghost)):
+        if base:
+            at = first_ghost + ng
+        for src, flips in group:
+            T[at:at + src.size] = reflected(T[base + src], flips)
+            at += src.size
+    i, j = brute_force_pairs(e["x"], e["h"], n, support)
+    dx = e["x"][i] - e["x"][j]
+    g = grad_w(dx, 0.25 * support * (e["h"][i] + e["h"][j]))
+    V = e["V"]
+    partner = V[i, None] * np.einsum("kab,kb->ka", T[j], g)
+    f = V[j, None] * np.einsum("kab,kb->ka", T[i], g) + partner
+    ne = e["x"].shape[0]
+    F = np.stack([np.bincount(i, weights=f[:, a], minlength=ne)
+                  - np.bincount(j, weights=f[:, a], minlength=ne) for a in range(2)], axis=1)
+    ghost = j >= first_ghost
+    dvij = e["v"][i] - e["v"][j]
+    work = -np.bincount(i[ghost], weights=(dvij * partner).sum(axis=1)[ghost], minlength=ne)
+    Fr = np.zeros((ne, 2))
+    Fr[first_ghost:] = F[first_ghost:]
+    return F[:n], Fr, work[:n]
 
 
 def correction_inverse(A, cond_tol):
@@ -224,9 +273,11 @@ def reference_rates(ps: ParticleSet, g: GhostSet | None, mode: str, opt: SPHOpti
                     planes=()) -> dict:
     """The rates of the real particles and the ghosts' forces, in NumPy, with the symmetry
     planes ``planes`` (rows (k, c, s)) besides the axis."""
-    e, n, first_ghost, ng, ghost_images = extended_set(ps, g, mode, opt, planes)
+    e, n, first_ghost, ng, image_sets = extended_set(ps, g, mode, opt, planes)
+    ghost_images = image_sets[1]
     S, Fr, n_pairs = pair_sums(e, n, first_ghost, g is not None, ps.m, opt)
     axi, corrected = mode == "axisymmetric", opt.momentum_form == "corrected"
+    adjoint = opt.momentum_form == "adjoint"
     x, v, h, rho = ps.x, ps.v, ps.h, ps.rho
     sig = ps.sdev.copy()
     for a in range(3):
@@ -239,7 +290,7 @@ def reference_rates(ps: ParticleSet, g: GhostSet | None, mode: str, opt: SPHOpti
     r_eff = np.maximum(x[:, 0], opt.r_min_factor * h)
     if axi:
         D[:, 2, 2] = v[:, 0] / r_eff
-        if opt.axis_blend > 0.0:  # within axis_blend·h of the axis D_θθ → D_rr
+        if opt.axis_blend > 0.0 and not adjoint:  # within axis_blend·h of the axis D_θθ → D_rr
             wgt = np.minimum(x[:, 0] / (opt.axis_blend * h), 1.0)
             D[:, 2, 2] = wgt * D[:, 2, 2] + (1.0 - wgt) * D[:, 0, 0]
     drho = -rho * np.trace(D, axis1=1, axis2=2)
@@ -248,10 +299,17 @@ def reference_rates(ps: ParticleSet, g: GhostSet | None, mode: str, opt: SPHOpti
         div = np.stack([gs[:, 0, 0] + gs[:, 2, 1], gs[:, 2, 0] + gs[:, 1, 1]], axis=1)
         dv = div / rho[:, None] + S["Fv"]
         de = np.einsum("nij,nij->n", sig, D) / rho + S["ev"]
+    elif adjoint:
+        F, Fr2, work = adjoint_forces(e, n, first_ghost, ng, image_sets, A_inv, opt.support)
+        dv = S["Fv"] + F / ps.m[:, None]
+        dv[:, 0] -= (sig[:, 2, 2] / (rho * r_eff) if axi else 0.0)
+        S["ev"] = S["ev"] + work / ps.m
+        de = np.einsum("nij,nij->n", sig, D) / rho + S["ev"]
+        Fr = Fr + Fr2
     else:
         dv = S["Fs"] + S["Fv"]
         de = S["es"] + S["ev"]
-    if axi:
+    if axi and not adjoint:
         dv[:, 0] += (sig[:, 0, 0] - sig[:, 2, 2]) / (rho * r_eff)
         dv[:, 1] += sig[:, 0, 1] / (rho * r_eff)
         if not corrected:
@@ -321,15 +379,16 @@ def assert_rates_close(got, want: dict, ghost_rows=slice(None)) -> None:
     assert got.n_pairs == want["n_pairs"]
 
 
-@pytest.mark.parametrize("form", ["symmetric", "corrected"])
+@pytest.mark.parametrize(("form", "art"), [("symmetric", 0.0), ("symmetric", 0.3),
+                                          ("corrected", 0.0), ("corrected", 0.3),
+                                          ("adjoint", 0.0)])
 @pytest.mark.parametrize("with_ghosts", [False, True], ids=["no-ghosts", "ghosts"])
-@pytest.mark.parametrize("art", [0.0, 0.3], ids=["no-art", "art-stress"])
 def test_rates_match_numpy(mode, form, with_ghosts, art):
     """compute_rates (par=None: the particles' sound speeds as they are) against the NumPy
-    rates for both geometry modes, both momentum forms, with and without ghosts (mirrored
-    ones too) and artificial stress: D, W, L, continuity, momentum, energy, viscous heating
-    and the ghosts' forces at RTOL of each field's largest entry; the fallbacks and the
-    number of active pairs exactly."""
+    rates for both geometry modes, the three momentum forms, with and without ghosts
+    (mirrored ones too) and artificial stress (not in the adjoint form): D, W, L,
+    continuity, momentum, energy, viscous heating and the ghosts' forces at RTOL of each
+    field's largest entry; the fallbacks and the number of active pairs exactly."""
     ps = make_block(mode, seed=6)
     sub, ghosts = split_block(ps)
     if not with_ghosts:
@@ -359,7 +418,7 @@ def test_rates_match_numpy(mode, form, with_ghosts, art):
 BLOCK_PLANES = np.array([[1.0, 0.0, 1.0], [0.0, 12 * DX, -1.0]])
 
 
-@pytest.mark.parametrize("form", ["symmetric", "corrected"])
+@pytest.mark.parametrize("form", ["symmetric", "corrected", "adjoint"])
 def test_rates_with_symmetry_planes_match_numpy(mode, form):
     """With two symmetry planes besides the axis (BLOCK_PLANES: the block's particles near
     z = 0, near r = 12 DX, and at the corners have single and double images, the ghosts
@@ -412,7 +471,7 @@ def test_rates_with_parameters_compute_the_sound_speed(mode):
     assert_rates_close(got, reference_rates(ps, None, mode, SPHOptions()))
 
 
-@pytest.mark.parametrize("form", ["symmetric", "corrected"])
+@pytest.mark.parametrize("form", ["symmetric", "corrected", "adjoint"])
 def test_rates_split_over_ranks_match_numpy(mode, form, comm):
     """Collective. A neighbour list that splits the pairs over the ranks (NeighbourSearch
     with comm; each rank has its own ghosts, here every size-th one) gives the NumPy rates
@@ -426,7 +485,7 @@ def test_rates_split_over_ranks_match_numpy(mode, form, comm):
                            rho=ghosts.rho[mine], h=ghosts.h[mine], c=ghosts.c[mine],
                            sdev=ghosts.sdev[mine], p=ghosts.p[mine], q=ghosts.q[mine],
                            ids=ghosts.ids[mine])
-    opt = SPHOptions(momentum_form=form, artificial_stress=0.3)
+    opt = SPHOptions(momentum_form=form, artificial_stress=0.0 if form == "adjoint" else 0.3)
     search = NeighbourSearch(support=opt.support, skin=opt.skin, comm=comm)
     got = compute_rates(sub, mode, opt, own, search)
     pushed = comm.allreduce(float(np.abs(got.ghost_force).max(initial=0.0)), op=MPI.MAX)

@@ -204,11 +204,15 @@ def test_options_validation(field, value):
 
 
 def test_options_kernel_args():
-    """The options' kernel tuple has the documented order; the artificial stress's W(Δp)
-    is 0 when it is off."""
+    """The options' kernel tuple has the documented order (the momentum form as its index
+    in MOMENTUM_FORMS); the artificial stress's W(Δp) is 0 when it is off, and the adjoint
+    form refuses it by name."""
     args = SPHOptions(alpha=0.5, momentum_form="corrected").kernel_args("axisymmetric")
-    assert args[0] is True and args[3] == 0.5 and args[6] is True and args[10] == 0.0
+    assert args[0] is True and args[3] == 0.5 and args[6] == 1 and args[10] == 0.0
+    assert SPHOptions(momentum_form="adjoint").kernel_args("plane_strain")[6] == 2
     assert SPHOptions(artificial_stress=0.3).kernel_args("plane_strain")[10] > 0.0
+    with pytest.raises(ValueError, match="'artificial_stress'"):
+        SPHOptions(momentum_form="adjoint", artificial_stress=0.3)
 
 
 # -- planar volume and eq. (2) ----------------------------------------------------------------
