@@ -255,21 +255,22 @@ class FESolid:
         self.mass, self.node_active, self.inv_mass = kernels.mass_state(self._complete(local),
                                                                         count)
 
-    def _group_nodes(self, scene: Scene) -> dict[int, IntArray]:
-        """Facet tag -> this rank's nodes on the facets of that boundary group."""
+    def _group_facets(self, scene: Scene) -> dict[int, IntArray]:
+        """Facet tag -> this rank's facets of that boundary group, as rows of their two
+        nodes."""
         fv = _dolfinx.facet_vertices(self.msh)
         cv = _dolfinx.cell_vertices(self.msh)
         vert_to_node = np.full(cv.max() + 1 if cv.size else 0, -1, dtype=np.int64)
         vert_to_node[cv.ravel()] = _dolfinx.cell_dofs(self.V).ravel()
-        return {tag: np.unique(vert_to_node[fv[scene.facet_tags.indices[
-            scene.facet_tags.values == tag]].ravel()]) for tag in scene.boundaries}
+        return {tag: vert_to_node[fv[scene.facet_tags.indices[
+            scene.facet_tags.values == tag]]].reshape(-1, 2) for tag in scene.boundaries}
 
     def _constraint_mask(self, scene: Scene) -> npt.NDArray[np.bool_]:
         """(n_nodes, 2) mask of velocity components held at zero."""
         fixed = np.zeros((self.n_nodes, 2), dtype=bool)
-        group_nodes = self._group_nodes(scene)
+        group_facets = self._group_facets(scene)
         for tag, kind in scene.boundaries.items():
-            nodes = group_nodes[tag]
+            nodes = group_facets[tag].ravel()
             for comp, held in enumerate(BC_KINDS[kind]):
                 if held:
                     fixed[nodes, comp] = True
@@ -281,37 +282,40 @@ class FESolid:
     def symmetry_planes(self) -> Array:
         """Collective. The particles' symmetry planes of the scene's ``roller_x``,
         ``roller_y`` and ``axis`` facet groups, rows (k, c, s) of
-        :mod:`~fesph_fenicsx.sph.mirrors`: the line x_k = c of the group's facets (k the
-        component held), the side s where the cells that hold those facets lie. The axis of
-        an axisymmetric scene is always a plane, so an ``axis`` group there adds none.
+        :mod:`~fesph_fenicsx.sph.mirrors`: each line x_k = c that facets of the group lie on
+        (k the component held; a group may hold several, such as both sides of a strip),
+        on the side s where the cells that hold those facets lie. The axis of an
+        axisymmetric scene is always a plane, so an ``axis`` group there adds none.
         ``fixed`` groups hold FE nodes only.
 
         Raises:
-            ValueError: a group whose facets do not lie on one line x_k = const, named.
+            ValueError: a group with a facet that is not normal to x_k, named.
         """
-        scene = self.scene
+        scene, comm = self.scene, self.comm
+        tol = 1e-9 * comm.allreduce(float(np.abs(self.x).max(initial=0.0)), op=MPI.MAX)
         rows = []
-        for tag, nodes in sorted(self._group_nodes(scene).items()):
+        for tag, facets in sorted(self._group_facets(scene).items()):
             kind = scene.boundaries[tag]
             if kind not in ("roller_x", "roller_y", "axis") or (
                     kind == "axis" and self.axisymmetric):
                 continue
             k = 1 if kind == "roller_y" else 0
-            xs = self.x[nodes, k]
-            lo = self.comm.allreduce(float(xs.min(initial=np.inf)), op=MPI.MIN)
-            hi = self.comm.allreduce(float(xs.max(initial=-np.inf)), op=MPI.MAX)
-            scale = self.comm.allreduce(float(np.abs(self.x).max(initial=0.0)), op=MPI.MAX)
-            if hi - lo > 1e-9 * scale:
+            ends = self.x[facets, k]  # (facets, 2)
+            bad = np.flatnonzero(np.abs(ends[:, 0] - ends[:, 1]) > tol)
+            bad_at = comm.allgather(self.x[facets[bad[0]]].tolist() if bad.size else None)
+            first = next((b for b in bad_at if b is not None), None)
+            if first is not None:
                 raise ValueError(
-                    f"boundary group {tag} ({kind}) acts on the particles as a symmetry "
-                    f"plane x[{k}] = const, but its facets span x[{k}] from {lo:.6g} to "
-                    f"{hi:.6g} m (a {kind} group for particles must be straight and normal "
-                    f"to x[{k}])")
-            c = 0.5 * (lo + hi)
-            on = np.isin(self.cells, nodes).sum(axis=1) >= 2  # the cells that hold its facets
-            side = self.comm.allreduce(float((self.x[self.cells[on]].mean(axis=1)[:, k]
-                                              - c).sum()), op=MPI.SUM)
-            rows.append((float(k), c, 1.0 if side >= 0.0 else -1.0))
+                    f"boundary group {tag} ({kind}) acts on the particles as symmetry planes "
+                    f"x[{k}] = const, but its facet from {first[0]} to {first[1]} m is not "
+                    f"normal to x[{k}] (a {kind} group for particles must lie on lines "
+                    f"x[{k}] = const)")
+            lines = np.unique(np.concatenate(comm.allgather(np.round(ends[:, 0] / tol))))
+            for c in lines * tol:
+                mine = np.isin(self.cells, facets[np.abs(ends[:, 0] - c) <= tol]).sum(axis=1) >= 2
+                side = comm.allreduce(float((self.x[self.cells[mine]].mean(axis=1)[:, k]
+                                             - c).sum()), op=MPI.SUM)
+                rows.append((float(k), float(c), 1.0 if side >= 0.0 else -1.0))
         return np.array(rows, dtype=np.float64).reshape(-1, 3)
 
     def stress_for_forces(self) -> Array:
