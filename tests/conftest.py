@@ -129,13 +129,14 @@ def taylor_measures_of(sim: Simulation) -> dict:
     return {k: 1e3 * v for k, v in m.items()}
 
 
-def run_taylor(comm, method: str, resolution: int = 1) -> dict:
+def run_taylor(comm, method: str, resolution: int = 1, per_cell: bool = False) -> dict:
     """Collective. The Taylor impact of §4.1 to rest (KE < 1 % of KE₀) with one method
-    (pure SPH on the paper's lattice): L, D, W (mm), the energy error, the time and steps,
+    (pure SPH on the paper's lattice, or with ``per_cell`` one particle per triangle of the
+    mesh): L, D, W (mm), the energy error, the time and steps,
     the particle and active-cell counts, the kinetic-energy fraction at the end, the stage
     calls and the error message if the run stopped."""
-    lattice = ({0: tuple(resolution * c for c in TAYLOR_LATTICE)} if method == "sph"
-               else None)
+    lattice = ({0: tuple(resolution * c for c in TAYLOR_LATTICE)}
+               if method == "sph" and not per_cell else None)
     sim = Simulation(taylor_scene(comm, resolution),
                      Settings(method=method, end_time=150e-6, lattice=lattice))
     error = None
@@ -156,15 +157,17 @@ def run_taylor(comm, method: str, resolution: int = 1) -> dict:
 
 @pytest.fixture(scope="session")
 def taylor():
-    """Session-scoped: ``taylor(method, resolution=1, serial=False)`` -> :func:`run_taylor`
-    on COMM_WORLD (or COMM_SELF with ``serial``), each run once per session."""
+    """Session-scoped: ``taylor(method, resolution=1, serial=False, per_cell=False)`` ->
+    :func:`run_taylor` on COMM_WORLD (or COMM_SELF with ``serial``), each run once per
+    session."""
     runs: dict[tuple, dict] = {}
 
-    def get(method: str, resolution: int = 1, serial: bool = False) -> dict:
-        key = (method, resolution, serial)
+    def get(method: str, resolution: int = 1, serial: bool = False,
+            per_cell: bool = False) -> dict:
+        key = (method, resolution, serial, per_cell)
         if key not in runs:
             runs[key] = run_taylor(MPI.COMM_SELF if serial else MPI.COMM_WORLD, method,
-                                   resolution)
+                                   resolution, per_cell)
         return runs[key]
     return get
 

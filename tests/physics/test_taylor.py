@@ -88,6 +88,19 @@ def test_taylor_sph_length_vs_fe(taylor):
     assert abs(r["L"] / fe["L"] - 1) < 0.03, (r, fe)
 
 
+def test_taylor_sph_one_particle_per_cell(taylor):
+    """One particle per triangle of the paper's 658-cell mesh (the irregular set that
+    conversion makes, not a lattice) runs to rest, with L within 3 % of the 630-particle
+    lattice run (issue 17; measured −0.3 %: 19.45 against 19.51 mm, energy error 4.6 %
+    against the lattice's 1.3 %), and D, W within 5 % of it (measured +0.2 %, −1.7 %)."""
+    cells, lattice = taylor("sph", per_cell=True), taylor("sph")
+    assert cells["particles"] == 658, cells
+    assert_ran_to_rest(cells)
+    assert abs(cells["L"] / lattice["L"] - 1) < 0.03, (cells, lattice)
+    for k in ("D", "W"):
+        assert abs(cells[k] / lattice[k] - 1) < 0.05, (k, cells, lattice)
+
+
 @pytest.mark.slow
 def test_taylor_sph_refinement(taylor):
     """2 520 particles (20 × 126) run to rest without blowing up (the collapse of the time

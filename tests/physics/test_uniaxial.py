@@ -12,8 +12,8 @@ precursor ahead (σ_HEL = 0.65 GPa, 16 m/s), which the front at u/2 does not see
 2 % (issue 17's). Measured: p/p_H 1.000–1.001 (fe, coupled) and 0.998–0.999 (sph),
 U_s/(c₀ + s u) 0.997–0.999 (fe, coupled) and 1.000–1.001 (sph), −σ_yy − p = −0.01–0.03 GPa
 (fe) and 0.21 GPa (sph), the shocked material within 0.8 m/s of rest, no conversion in
-``coupled``; one strip or two alike. Below it (5 m/s): an elastic wave at c_L = √((K + 4G/3)/ρ₀) = 5 146 m/s, within
-2 % (measured +0.05 % fe, +0.5 % sph).
+``coupled``; one strip or two alike. Below it (5 m/s): an elastic wave at
+c_L = √((K + 4G/3)/ρ₀) = 5 146 m/s, within 2 % (measured +0.05 % fe, +0.5 % sph).
 """
 
 from __future__ import annotations
