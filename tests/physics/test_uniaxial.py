@@ -13,7 +13,9 @@ precursor ahead (σ_HEL = 0.65 GPa, 16 m/s), which the front at u/2 does not see
 U_s/(c₀ + s u) 0.997–0.999 (fe, coupled) and 1.000–1.001 (sph), −σ_yy − p = −0.01–0.03 GPa
 (fe) and 0.21 GPa (sph), the shocked material within 0.8 m/s of rest, no conversion in
 ``coupled``; one strip or two alike. Below it (5 m/s): an elastic wave at
-c_L = √((K + 4G/3)/ρ₀) = 5 146 m/s, within 2 % (measured +0.05 % fe, +0.5 % sph).
+c_L = √((K + 4G/3)/ρ₀) = 5 146 m/s, within 2 % (measured +0.05 % fe, +0.5 % sph). Between
+the two (100 m/s): the elastic precursor at c_L carrying the Hugoniot elastic limit σ_HEL
+ahead of the plastic shock.
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ SIDES = 5  # the facet tag of both long sides, one roller_x group
 TIMES = (0.5e-6, 1.2e-6)  # s: the fronts at these times give the wave speed
 
 
-def strip_scene(comm, speed: float, two: bool) -> Scene:
+def strip_scene(comm, speed: float, two: bool, spacing: float = SPACING) -> Scene:
     """Collective. The strip [0, WIDTH] × [0, LENGTH] ("strip", structured quads of
     SPACING split into triangles) moving at −speed onto the wall y = 0; with ``two`` a
     second one below, [0, WIDTH] × [−LENGTH, 0] ("other"), moving at +speed, with nodes of
@@ -51,7 +53,7 @@ def strip_scene(comm, speed: float, two: bool) -> Scene:
                     x0, y0, _, x1, y1, _ = gmsh.model.getBoundingBox(dim, abs(curve))
                     across = abs(x1 - x0) > abs(y1 - y0)
                     gmsh.model.mesh.setTransfiniteCurve(
-                        abs(curve), round((WIDTH if across else LENGTH) / SPACING) + 1)
+                        abs(curve), round((WIDTH if across else LENGTH) / spacing) + 1)
                     if not across:
                         sides.append(abs(curve))
                 gmsh.model.mesh.setTransfiniteSurface(surface)
@@ -82,16 +84,18 @@ def points(sim):
     return tuple(np.concatenate(comm.allgather(a)) for a in parts)
 
 
-def front(y, vy, speed):
-    """Distance from the impact plane y = 0 at which the material's speed crosses speed/2,
-    interpolated between the last slowed point and the first that is not."""
+def front(y, vy, speed, level=None):
+    """Distance from the impact plane y = 0 at which the material's speed toward it
+    crosses ``level`` (default speed/2), interpolated between the last slowed point and the
+    first that is not."""
+    level = 0.5 * speed if level is None else level
     keep = y > 0.0
     order = np.argsort(y[keep])
     y, s = y[keep][order], -vy[keep][order]
-    k = int(np.flatnonzero(s > 0.5 * speed)[0])
+    k = int(np.flatnonzero(s > level)[0])
     if k == 0:
         return float(y[0])
-    return float(y[k - 1] + (0.5 * speed - s[k - 1]) / (s[k] - s[k - 1]) * (y[k] - y[k - 1]))
+    return float(y[k - 1] + (level - s[k - 1]) / (s[k] - s[k - 1]) * (y[k] - y[k - 1]))
 
 
 def impact(method: str, speed: float, two: bool) -> dict:
@@ -145,3 +149,39 @@ def test_elastic_wave_runs_at_the_longitudinal_speed(method):
     r = impact(method, u, two=False)
     assert r["U"] == pytest.approx(STEEL.c_longitudinal, rel=0.02), r
     assert abs(r["v"]) < 0.02 * u, r
+
+
+#: The elastic precursor of uniaxial strain (elastic–perfectly plastic, von Mises):
+#: σ_HEL = (K + 4G/3) Y₀ / (2G) = 0.653 GPa with K = ρ₀c₀², its particle speed σ_HEL/(ρ₀c_L).
+K_BULK = STEEL.rho0 * STEEL.c0 ** 2
+SIGMA_HEL = (K_BULK + 4.0 * STEEL.G / 3.0) * STEEL.Y0 / (2.0 * STEEL.G)
+U_HEL = SIGMA_HEL / (STEEL.rho0 * STEEL.c_longitudinal)
+
+
+@pytest.mark.parametrize(("method", "spacing", "tol"), [("fe", 0.1e-3, 0.02),
+                                                        ("sph", 0.05e-3, 0.03)])
+def test_elastic_precursor_and_the_hugoniot_elastic_limit(method, spacing, tol):
+    """Collective. 100 m/s onto the wall (p ≈ 3 GPa, above σ_HEL): an elastic precursor of
+    speed jump U_HEL = 16.1 m/s runs ahead at c_L, the plastic shock behind it at about
+    c₀ + s u; between them (the middle 40 % of the gap at 1.6 µs, 2.2 mm wide) −σ_yy is
+    σ_HEL. Tolerances, issue 17's: 2 % fe (measured +1.5 %, the precursor at c_L +0.4 %),
+    3 % sph at 0.05 mm (measured +2.4 % and +0.9 %; at 0.1 mm the plateau is 22 particles
+    long and the viscosity's overshoot puts it at +7.5 %)."""
+    u = 100.0
+    comm = MPI.COMM_WORLD
+    lattice = ({0: (round(WIDTH / spacing), round(LENGTH / spacing))} if method == "sph"
+               else None)
+    sim = Simulation(strip_scene(comm, u, False, spacing), Settings(
+        method=method, end_time=1.6e-6, rest_fraction=None, lattice=lattice))
+    fronts = []
+    for t in (1.0e-6, 1.6e-6):
+        sim.run(until=t * (1 - 1e-12))
+        y, vy, _, syy = points(sim)
+        fronts.append((sim.t, front(y, vy, u, u - 0.5 * U_HEL),
+                       front(y, vy, u, 0.5 * (u - U_HEL))))
+    (t1, e1, p1), (t2, e2, p2) = fronts
+    assert (e2 - e1) / (t2 - t1) + u == pytest.approx(STEEL.c_longitudinal, rel=tol)
+    assert (p2 - p1) / (t2 - t1) + u == pytest.approx(STEEL.c0 + STEEL.s * u, rel=0.02)
+    plateau = (y > p2 + 0.3 * (e2 - p2)) & (y < e2 - 0.3 * (e2 - p2))
+    assert plateau.sum() > 50
+    assert -syy[plateau].mean() == pytest.approx(SIGMA_HEL, rel=tol)
