@@ -33,10 +33,11 @@ END = 3.0e-6  # s: the plastic wave has crossed the bar about twice
 X_GROUP, Y_GROUP = 11, 12  # facet tags of the sides x = x_lo and y = y_lo
 
 
-def bar_scene(comm, mode, x_range, y_range, boundaries=None, walls=()) -> Scene:
+def bar_scene(comm, mode, x_range, y_range, boundaries=None, walls=(), speed=SPEED
+              ) -> Scene:
     """Collective. Bars on [x_lo, x_hi] × [y_lo, y_hi] (m), meshed with crossed diagonals
     (a mesh symmetric about every grid line); cells above y = 0 are body 1 moving down at
-    SPEED, those below body 2 moving up. Facet tags: X_GROUP on x = x_lo, Y_GROUP on
+    ``speed``, those below body 2 moving up. Facet tags: X_GROUP on x = x_lo, Y_GROUP on
     y = y_lo; ``boundaries`` = {tag: kind}."""
     (x0, x1), (y0, y1) = x_range, y_range
     msh = dolfinx.mesh.create_rectangle(
@@ -52,9 +53,9 @@ def bar_scene(comm, mode, x_range, y_range, boundaries=None, walls=()) -> Scene:
     fy = np.setdiff1d(fy, fx)
     ft = _dolfinx.meshtags(msh, tdim - 1, np.concatenate([fx, fy]),
                            np.concatenate([np.full(fx.size, X_GROUP), np.full(fy.size, Y_GROUP)]))
-    bodies = {1: Body(TAYLOR_STEEL, (0.0, -SPEED))}
+    bodies = {1: Body(TAYLOR_STEEL, (0.0, -speed))}
     if y0 < 0.0:
-        bodies[2] = Body(TAYLOR_STEEL, (0.0, SPEED))
+        bodies[2] = Body(TAYLOR_STEEL, (0.0, speed))
     return Scene.from_dolfinx(msh, ct, ft, bodies, boundaries or {}, mode=mode, walls=walls)
 
 
@@ -112,6 +113,32 @@ def test_half_bar_on_roller_x_follows_the_full_bar(method, comm):
     cut = bar_scene(comm, "plane_strain", (0.0, HALF_WIDTH), (0.0, LENGTH),
                     {X_GROUP: "roller_x"}, walls=wall)
     assert_follows(cut, full, method)
+
+
+def test_coupled_half_bar_on_roller_x_follows_the_full_bar(comm):
+    """Collective. Coupled, plane strain, 400 m/s onto the wall to 3 µs: the half bar on
+    ``roller_x`` converts exactly half the full bar's cells (310 of 620) and its nodes and
+    particles follow their twins within 1e-3 of the spacing (measured 2e-5 for the nodes and
+    1e-4 for the particles, energies equal to 1e-6: not round-off, as in pure fe and sph;
+    the coupled step has a part that is not mirror-exact in the full bar, not found yet)."""
+    wall = (RigidWall((0.0, 0.0), (0.0, 1.0)),)
+    full = bar_scene(comm, "plane_strain", (-HALF_WIDTH, HALF_WIDTH), (0.0, LENGTH),
+                     walls=wall, speed=400.0)
+    cut = bar_scene(comm, "plane_strain", (0.0, HALF_WIDTH), (0.0, LENGTH),
+                    {X_GROUP: "roller_x"}, walls=wall, speed=400.0)
+    sims = [simulation(s, "coupled") for s in (cut, full)]
+    x0 = [points(s, "fe")[0] for s in sims]
+    twin = (((x0[0][:, None, :] - x0[1][None, :, :]) ** 2).sum(axis=2)).argmin(axis=1)
+    for s in sims:
+        s.run()
+    cut_run, full_run = sims
+    assert cut_run.particles.n > 100 and 2 * cut_run.particles.n == full_run.particles.n
+    xc, xf = points(cut_run, "fe")[0], points(full_run, "fe")[0]
+    assert np.abs(xc - xf[twin]).max() < 1e-3 * SPACING
+    pc, pf = cut_run.particles.x, full_run.particles.x
+    gap = np.sqrt(((pc[:, None, :] - pf[None, :, :]) ** 2).sum(axis=2)).min(axis=1)
+    assert gap.max() < 1e-3 * SPACING
+    assert abs(cut_run.energy_error() - full_run.energy_error()) < 1e-5
 
 
 def test_quarter_bar_follows_two_bars_colliding(comm):
