@@ -172,6 +172,24 @@ def taylor():
     return get
 
 
+def run_with_drift_bound(sim: Simulation) -> dict:
+    """Collective. Run the particles' ``sim`` to its end: its momentum drift, the round-off
+    bound 4 ε Σ_steps Σ m|v| of the tests that state it (a velocity update, the pair forces'
+    cancellation and the sum Σ m v, each ≈ ε Σ m|v| a step, accumulated linearly), the
+    energy error, the kinetic-energy fraction, the steps and the particle count."""
+    p0 = sim.momentum()
+    scale = [0.0]  # Σ_steps Σ m|v|, kg m/s
+
+    def add_scale(s):
+        P = s.particles
+        scale[0] += float((P.m * np.abs(P.v).sum(axis=1)).sum())
+
+    sim.run(callback=add_scale)
+    return {"p0": p0, "drift": np.abs(sim.momentum() - p0), "steps": sim.n,
+            "bound": 4.0 * np.finfo(float).eps * scale[0], "energy_error": sim.energy_error(),
+            "ke_fraction": sim.kinetic_energy() / sim.KE0, "n": sim.particles.n}
+
+
 def skip_unless_parallel() -> None:
     """Skip serially: the comparison needs ``mpirun`` (the suite runs again under it)."""
     if MPI.COMM_WORLD.size == 1:

@@ -11,7 +11,7 @@ from __future__ import annotations
 import dolfinx.mesh
 import numpy as np
 import pytest
-from conftest import DX, make_block
+from conftest import DX, make_block, run_with_drift_bound
 from mpi4py import MPI
 
 from fesph_fenicsx import _dolfinx, sph
@@ -299,17 +299,7 @@ def collision() -> dict:
     sim = Simulation(block_scene(comm, blocks, height, spacing),
                      Settings(method="sph", end_time=8e-6, rest_fraction=None,
                               lattice=block_lattice(blocks, height, spacing)))
-    p0 = sim.momentum()
-    scale = [0.0]  # Σ_steps Σ m|v|, kg m/s (per unit thickness)
-
-    def add_scale(s):
-        P = s.particles
-        scale[0] += float((P.m * np.abs(P.v).sum(axis=1)).sum())
-
-    sim.run(callback=add_scale)
-    return {"p0": p0, "drift": np.abs(sim.momentum() - p0), "steps": sim.n,
-            "bound": 4.0 * np.finfo(float).eps * scale[0], "energy_error": sim.energy_error(),
-            "ke_fraction": sim.kinetic_energy() / sim.KE0, "n": sim.particles.n}
+    return run_with_drift_bound(sim)
 
 
 def test_two_body_momentum(collision):
