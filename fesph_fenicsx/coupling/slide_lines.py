@@ -22,7 +22,6 @@ from ..contact.surface import NodeExchange, allgather, joined, put_rows
 from ..contact.walls import wall_gap
 from ..grid import VerletPairs, points_in_cells, verlet_pairs
 from ..jit import kernel
-from ..sph.mirrors import plane_table
 
 
 @kernel
@@ -215,10 +214,9 @@ class ParticleSlideLines:
             fe = model.fe
             exchange, seg = NodeExchange.of_segments(fe, model.boundary.segment_gids(False))
             gids = exchange.gid
-            planes = plane_table(model.mode, model.planes)
-            if planes.shape[0] and seg.shape[0]:  # a symmetry plane is not a slide line
+            if model.planes.shape[0] and seg.shape[0]:  # a symmetry plane: no slide line
                 x = exchange.positions(fe)
-                for k, c, _ in planes:
+                for k, c, _ in model.planes:
                     on = np.abs(x[:, int(k)] - c) <= model.surface.wall_tol
                     seg = seg[~(on[seg[:, 0]] & on[seg[:, 1]])]
             seg_body = np.zeros(0, dtype=np.int64)

@@ -15,7 +15,7 @@ from ..fe import FESolid
 from ..materials import Material, PointParameters
 from ..scene import Scene
 from ..sph import ParticleSet
-from ..sph.mirrors import NO_PLANES
+from ..sph.mirrors import NO_PLANES, plane_table
 from .settings import Settings
 from .timers import StageTimers
 
@@ -109,9 +109,11 @@ class Model:
         self.node_tol = 1e-6 * math.sqrt(self.comm.allreduce(
             float(self.fe.area0.min(initial=math.inf)), op=MPI.MIN))
         self.boundary = FEBoundary(self.fe)
-        #: The particles' symmetry planes of the facet groups besides the axis
-        #: (:mod:`~fesph_fenicsx.sph.mirrors`; checked here, before any work).
-        self.planes = self.fe.symmetry_planes() if settings.method != "fe" else NO_PLANES
+        #: The particles' symmetry planes: the axis (axisymmetric) and the facet groups'
+        #: (:func:`~fesph_fenicsx.sph.mirrors.plane_table`; checked here, before any work;
+        #: none in method fe, which has no particles).
+        self.planes = (plane_table(self.mode, self.fe.symmetry_planes())
+                       if settings.method != "fe" else NO_PLANES)
         self.surface = None  # the coupled method's SlidingSurface
         self.ledger = Ledger()
         self.conversions = 0

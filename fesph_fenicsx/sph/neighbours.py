@@ -295,8 +295,9 @@ class NeighbourSearch:
             one of every size-th particle from the r-th (particles are replicated), the
             pairs with a ghost (ghosts are each rank's own cells) the rank's; the rates add
             the sums over the ranks.
-        planes: the symmetry planes of the particles besides the axis, rows (k, c, s)
-            (:mod:`~fesph_fenicsx.sph.mirrors`).
+        planes: the symmetry planes of the particles, rows (k, c, s)
+            (:mod:`~fesph_fenicsx.sph.mirrors`); the axis is added in axisymmetric mode if
+            they do not hold it.
 
     Attributes:
         pairs: (pairs_i, pairs_j, mirror_real, mirror_ghost): the candidate pairs in the

@@ -7,7 +7,6 @@ import numpy as np
 
 from . import integrate
 from .kernel import NU
-from .mirrors import plane_table
 from .neighbours import NeighbourSearch
 from .rates import RateEvaluation
 
@@ -42,7 +41,6 @@ class ParticleStage:
         self.rates = evaluation()
         self.rates_plain = evaluation() if ghosts is not None else self.rates
         self.pairwise = s.sph_energy == "pairwise"
-        self.planes = plane_table(model.mode, model.planes)
         self.nu = NU[model.mode]
         self.h_factor = float(s.h_factor)
         self.a = np.zeros((model.particles.n, 2))
@@ -72,7 +70,7 @@ class ParticleStage:
             self.a = np.zeros((P.n, 2))
         self.v_old, (pushed, rubbed), lifted = integrate.predict(
             P.kin, self.a, model.particle_radius(), (float(dt), float(dt_avg)), model.walls,
-            model.gravity, self.planes)
+            model.gravity, model.planes)
         booked = model.ledger.particles
         booked["particle_contact"] += pushed
         booked["particle_friction"] += rubbed

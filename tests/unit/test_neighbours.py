@@ -267,11 +267,15 @@ def test_pair_work_split_over_ranks_gives_the_rates_of_one_rank(mode):
 
 
 def test_search_validation_and_errors():
-    """Bad support, skin and headroom are refused by name; an unknown mode and a
+    """Bad support, skin and headroom are refused by name, and a symmetry plane that is
+    not (direction 0 or 1, a finite position, side ±1) with its row; an unknown mode and a
     non-finite position (a run gone unstable) stop the update with a clear error."""
     for kw in ({"support": 0.0}, {"skin": -0.1}, {"headroom": np.nan}):
         with pytest.raises(ValueError, match=f"'{next(iter(kw))}'"):
             NeighbourSearch(**kw)
+    for row in ((2.0, 0.0, 1.0), (0.0, np.inf, 1.0), (1.0, 0.0, 0.5)):
+        with pytest.raises(ValueError, match=r"symmetry plane \["):
+            NeighbourSearch(planes=[row])
     ns = NeighbourSearch()
     x, h = np.array([[0.0, 0.0], [1e-3, 0.0]]), np.full(2, 1e-3)
     with pytest.raises(ValueError, match="geometry mode"):
